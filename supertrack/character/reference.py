@@ -1,0 +1,152 @@
+"""The kinematic reference: a database's clips read off onto a character's bodies.
+
+For every frame (60 Hz) of every clip this holds the world state K of the character's bodies and
+the local joint rotations and velocities that PD targets are built from. Velocities are central
+finite differences (angular ones from the quaternion log); cyclic clips wrap around, and their
+root travel per cycle is kept so that looping carries the root on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from supertrack.character.character import Character
+from supertrack.math.quat import (
+    quat_conj,
+    quat_mul,
+    quat_normalize,
+    quat_rotate_inv,
+    quat_to_rotvec,
+    quat_unroll,
+)
+from supertrack.mocap.skeleton import Clip, forward_kinematics
+from supertrack.state import BodyState
+
+
+@dataclass
+class Reference:
+    """Reference frames of many clips on one character, concatenated over clips.
+
+    Fields:
+        state: world body states, ``[F, B, ...]`` (see :class:`BodyState`).
+        joint_rot: ``[F, J, 4]`` joint rotations, body ``j+1`` in its parent's frame.
+        joint_vel: ``[F, J, 3]`` joint angular velocities in the child body's frame (rad/s).
+        clip_start: ``[C]`` first frame of each clip; ``clip_len``: ``[C]`` frames per clip (for a
+            cyclic clip: per cycle, the last frame, equal to the first, dropped).
+        cyclic: ``[C]`` bool; ``carry``: ``[C, 3]`` root travel per cycle (m), zero if not cyclic.
+        weights: ``[C]`` sampling weights; ``names``: clip names.
+        fps: frame rate (60).
+    """
+
+    state: BodyState
+    joint_rot: Tensor
+    joint_vel: Tensor
+    clip_start: Tensor
+    clip_len: Tensor
+    cyclic: Tensor
+    carry: Tensor
+    weights: Tensor
+    names: list[str]
+    fps: float
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.state.pos.shape[0])
+
+    def frame_index(self, clip: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """Row of frame ``t`` of ``clip`` and the root shift from looping. ``[N] -> [N], [N, 3]``.
+
+        ``t`` may run past the end of a cyclic clip (it loops); for other clips it is clamped.
+        """
+        length = self.clip_len[clip]
+        cyc = self.cyclic[clip]
+        cycles = torch.where(cyc, torch.div(t, length, rounding_mode="floor"), torch.zeros_like(t))
+        local = torch.where(cyc, t - cycles * length, t.clamp(max=length - 1))
+        shift = cycles.to(self.carry.dtype)[:, None] * self.carry[clip]
+        return self.clip_start[clip] + local, shift
+
+    def lookup(self, clip: Tensor, t: Tensor) -> tuple[BodyState, Tensor, Tensor]:
+        """Kinematic state, joint rotations and joint velocities at ``(clip, t)``, batch ``[N]``."""
+        row, shift = self.frame_index(clip, t)
+        s = self.state[row]
+        s = BodyState(s.pos + shift[:, None, :], s.vel, s.rot, s.ang)
+        return s, self.joint_rot[row], self.joint_vel[row]
+
+
+def _central_diff(x: Tensor, prev: Tensor, nxt: Tensor, fps: float) -> Tensor:
+    """``(x[i+1] - x[i-1]) * fps / 2`` with given neighbours beyond both ends. ``x: [F, ...]``."""
+    ext = torch.cat((prev[None], x, nxt[None]), 0)
+    return (ext[2:] - ext[:-2]) * (0.5 * fps)
+
+
+def _ang_diff(q: Tensor, prev: Tensor, nxt: Tensor, fps: float) -> Tensor:
+    ext = torch.cat((prev[None], q, nxt[None]), 0)
+    return quat_to_rotvec(quat_mul(ext[2:], quat_conj(ext[:-2]))) * (0.5 * fps)
+
+
+def clip_on_character(clip: Clip, character: Character) -> tuple[BodyState, Tensor, Tensor, Tensor]:
+    """One clip's reference on ``character``: ``(state [F', B], joint_rot, joint_vel, carry [3])``.
+
+    A cyclic clip drops its last frame (which equals the first after ``make_seamless``) and its
+    velocities wrap around the seam.
+    """
+    pos_all, rot_all = forward_kinematics(clip.skeleton, clip.root_pos.double(), clip.rot_l.double())
+    idx = torch.tensor(character.skeleton_joints)
+    pos, rot = pos_all[:, idx], quat_unroll(rot_all[:, idx], 0)  # [F, B, 3], [F, B, 4]
+    fps = clip.fps
+    if clip.cyclic and clip.num_frames >= 3:
+        carry = pos[-1, 0] - pos[0, 0]
+        carry[2] = 0.0
+        pos, rot = pos[:-1], rot[:-1]
+        vel = _central_diff(pos, pos[-1] - carry, pos[0] + carry, fps)
+        ang = _ang_diff(rot, rot[-1], rot[0], fps)
+    else:
+        carry = torch.zeros(3, dtype=pos.dtype)
+        if pos.shape[0] >= 2:
+            # One-sided differences at the ends: extrapolate a neighbour linearly.
+            vel = _central_diff(pos, 2 * pos[0] - pos[1], 2 * pos[-1] - pos[-2], fps)
+            ang = _ang_diff(
+                rot,
+                quat_mul(rot[0], quat_mul(quat_conj(rot[1]), rot[0])),
+                quat_mul(rot[-1], quat_mul(quat_conj(rot[-2]), rot[-1])),
+                fps,
+            )
+        else:
+            vel, ang = torch.zeros_like(pos), torch.zeros_like(pos)
+    parents = torch.tensor(character.body_parents[1:])
+    joint_rot = quat_normalize(quat_mul(quat_conj(rot[:, parents]), rot[:, 1:]))  # [F, J, 4]
+    joint_vel = quat_rotate_inv(rot[:, 1:], ang[:, 1:] - ang[:, parents])  # [F, J, 3]
+    hinge = character.hinge_mask
+    if hinge.any():
+        axes = character.hinge_axes[1:].double()[hinge]  # [H, 3]
+        jr = joint_rot[:, hinge]
+        along = (jr[..., 1:] * axes).sum(-1, keepdim=True)
+        joint_rot[:, hinge] = quat_normalize(torch.cat((jr[..., :1], along * axes), -1))
+        joint_vel[:, hinge] = (joint_vel[:, hinge] * axes).sum(-1, keepdim=True) * axes
+    state = BodyState(pos.float(), vel.float(), rot.float(), ang.float())
+    return state, joint_rot.float(), joint_vel.float(), carry.float()
+
+
+def build_reference(clips: list[Clip], character: Character, weights: list[float] | None = None) -> Reference:
+    """Concatenate every clip's reference on ``character``; ``weights`` default to clip durations."""
+    if not clips:
+        raise ValueError("no clips to build a reference from")
+    parts = [clip_on_character(c, character) for c in clips]
+    lens = torch.tensor([p[0].pos.shape[0] for p in parts])
+    if weights is None:
+        weights = [float(n) for n in lens]
+    return Reference(
+        state=BodyState.cat([p[0] for p in parts]),
+        joint_rot=torch.cat([p[1] for p in parts]),
+        joint_vel=torch.cat([p[2] for p in parts]),
+        clip_start=torch.cumsum(lens, 0) - lens,
+        clip_len=lens,
+        cyclic=torch.tensor([c.cyclic and c.num_frames >= 3 for c in clips]),
+        carry=torch.stack([p[3] for p in parts]),
+        weights=torch.tensor(weights, dtype=torch.float32),
+        names=[c.name for c in clips],
+        fps=clips[0].fps,
+    )

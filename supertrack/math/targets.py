@@ -1,0 +1,28 @@
+"""PD targets from policy offsets (paper §3.3): ``t = exp(alpha/2 * o) (x) k_t``."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from supertrack.math.quat import quat_exp, quat_mul
+
+ALPHA = math.radians(120.0)  # offset scale; METHOD.md §1: 120 degrees, not radians
+
+
+def mask_hinges(offsets: Tensor, hinge_axes: Tensor, hinge_mask: Tensor) -> Tensor:
+    """Project the offsets of hinge joints onto their axis. ``[..., J, 3], [J, 3], [J] -> [..., J, 3]``."""
+    if not bool(hinge_mask.any()):
+        return offsets
+    along = (offsets * hinge_axes).sum(-1, keepdim=True) * hinge_axes
+    return torch.where(hinge_mask[:, None], along, offsets)
+
+
+def pd_targets(offsets: Tensor, kin_rot: Tensor, alpha: float = ALPHA) -> Tensor:
+    """Target joint rotations: offsets rotate the kinematic joint rotations by ``alpha * |o|``.
+
+    ``offsets [..., J, 3]`` (joint-local axis), ``kin_rot [..., J, 4]`` -> ``[..., J, 4]``.
+    """
+    return quat_mul(quat_exp(0.5 * alpha * offsets), kin_rot)

@@ -1,0 +1,575 @@
+"""Read BVH motion-capture files into joint offsets, root translations and local quaternions.
+
+The reader keeps the file's own axes (usually Y-up) and converts lengths to metres. Rotation
+channels listed in the order ``c1 c2 c3`` give the local rotation ``R = R_c1(a1) @ R_c2(a2) @
+R_c3(a3)`` (angles in degrees), the standard BVH convention; quaternions are ``(w, x, y, z)``.
+
+Every problem with the input is raised as :class:`supertrack.errors.MocapError` with the file and,
+where it has one, the 1-based line number. A problem found at the end of the file (missing
+section, too few frames) is reported at the line after the last one.
+
+Position channels on joints other than the root (rare; they would replace that joint's OFFSET for
+the frame) are accepted, counted in the frame layout and otherwise ignored: the skeleton keeps
+its fixed offsets.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from supertrack.errors import MocapError
+
+UNIT_SCALES: dict[str, float] = {"m": 1.0, "cm": 0.01, "cmu": 0.056444, "inch": 0.0254}
+
+# Standing height of the skeleton in file units -> unit name (inclusive ranges).
+_HEIGHT_RANGES: tuple[tuple[float, float, str], ...] = (
+    (1.0, 2.5, "m"),
+    (20.0, 45.0, "cmu"),
+    (50.0, 95.0, "inch"),
+    (100.0, 250.0, "cm"),
+)
+
+_CHANNELS: dict[str, tuple[str, int]] = {
+    "xposition": ("pos", 0),
+    "yposition": ("pos", 1),
+    "zposition": ("pos", 2),
+    "xrotation": ("rot", 0),
+    "yrotation": ("rot", 1),
+    "zrotation": ("rot", 2),
+}
+_CANONICAL = {k: k[0].upper() + k[1:] for k in _CHANNELS}
+
+_TOKEN = re.compile(r"[{}]|[^\s{}]+")
+
+
+@dataclass
+class BvhMotion:
+    """A BVH take: skeleton (offsets in metres) and per-frame root translation and rotations.
+
+    Shapes: ``offsets_m`` [J, 3]; ``root_pos_m`` [F, 3]; ``rot_l`` [F, J, 4] (w, x, y, z), all
+    float64 in the file's axes. ``end_sites_m`` maps a joint index to its first End Site offset [3].
+    """
+
+    path: str
+    names: list[str]
+    parents: list[int]
+    offsets_m: np.ndarray
+    end_sites_m: dict[int, np.ndarray]
+    root_pos_m: np.ndarray
+    rot_l: np.ndarray
+    fps: float
+    units: str
+    scale: float
+
+    @property
+    def num_frames(self) -> int:
+        """Number of frames F."""
+        return int(self.rot_l.shape[0])
+
+    @property
+    def num_joints(self) -> int:
+        """Number of joints J (End Sites excluded)."""
+        return len(self.names)
+
+
+@dataclass
+class _Joint:
+    """One joint while parsing: channels as (kind, axis) pairs, in file order."""
+
+    name: str
+    parent: int
+    line: int
+    offset: np.ndarray | None = None
+    channels: list[tuple[str, int]] = field(default_factory=list)
+    end_site: np.ndarray | None = None
+
+
+class _Tokens:
+    """Whitespace/brace tokens of a list of lines, with 1-based line numbers and one-token peek.
+
+    Tokens are produced lazily, so after the hierarchy and the MOTION header have been consumed,
+    ``line`` of the last token tells where the frame data begins.
+    """
+
+    def __init__(self, lines: list[str], path: str):
+        self.lines = lines
+        self.path = path
+        self._iter = self._generate()
+        self._peeked: tuple[str, int] | None = None
+        self.last_line = 0
+
+    def _generate(self) -> Iterator[tuple[str, int]]:
+        for i, text in enumerate(self.lines):
+            for tok in _TOKEN.findall(text):
+                yield tok, i + 1
+
+    @property
+    def eof_line(self) -> int:
+        """The line after the last line of the file."""
+        return len(self.lines) + 1
+
+    def peek(self) -> tuple[str, int] | None:
+        """Next (token, line) without consuming it, or None at end of file."""
+        if self._peeked is None:
+            self._peeked = next(self._iter, None)
+        return self._peeked
+
+    def next(self, what: str) -> tuple[str, int]:
+        """Consume the next (token, line); at end of file raise, saying ``what`` was expected."""
+        tok = self.peek()
+        if tok is None:
+            raise self.error(f"unexpected end of file: expected {what}", self.eof_line)
+        self._peeked = None
+        self.last_line = tok[1]
+        return tok
+
+    def expect(self, word: str) -> int:
+        """Consume the token ``word`` (case-insensitive) and return its line."""
+        tok, line = self.next(f"'{word}'")
+        if tok.lower() != word.lower():
+            raise self.error(f"expected '{word}', got '{tok}'", line)
+        return line
+
+    def rest_of_line(self, line: int) -> list[str]:
+        """Consume the tokens left on ``line``, stopping before a brace."""
+        out: list[str] = []
+        while (tok := self.peek()) is not None and tok[1] == line and tok[0] not in "{}":
+            out.append(self.next("a name")[0])
+        return out
+
+    def error(self, message: str, line: int | None) -> MocapError:
+        """A MocapError for this file."""
+        return MocapError(message, self.path, line)
+
+
+def read_bvh(path: str | os.PathLike, units: str | None = None) -> BvhMotion:
+    """Read a BVH file.
+
+    ``units`` is one of :data:`UNIT_SCALES` (file lengths are then multiplied by its scale to get
+    metres) or None to detect it from the skeleton's height (see :func:`_detect_units`). Raises
+    MocapError on any problem with the file.
+    """
+    spath = os.fspath(path)
+    if units is not None and units not in UNIT_SCALES:
+        raise MocapError(f"unknown units '{units}'; known: {', '.join(UNIT_SCALES)}", spath)
+    lines = _read_lines(spath)
+    toks = _Tokens(lines, spath)
+    joints = _parse_hierarchy(toks)
+    num_frames, frame_time = _parse_motion_header(toks)
+    data = _parse_frames(lines, toks.last_line, num_frames, _num_channels(joints), spath)
+    rot = _joint_rotations(joints, data)
+    if units is None:
+        units = _detect_units(joints, rot[0], spath)
+    return _build(spath, joints, data, rot, frame_time, units)
+
+
+def _read_lines(path: str) -> list[str]:
+    """All lines of the file (any line ending); MocapError if it cannot be read or is empty."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            text = f.read()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise MocapError(f"cannot read BVH file: {reason}", path) from None
+    if not text.strip():
+        raise MocapError("empty file (expected a BVH HIERARCHY)", path)
+    return text.splitlines()
+
+
+# ----------------------------------------------------------------------------- hierarchy
+
+
+def _parse_hierarchy(toks: _Tokens) -> list[_Joint]:
+    """Parse ``HIERARCHY ROOT ...`` up to (not including) MOTION; joints in file order."""
+    tok, line = toks.next("HIERARCHY")
+    if tok.upper() != "HIERARCHY":
+        raise toks.error(f"missing HIERARCHY: file starts with '{tok}'", line)
+    tok, line = toks.next("ROOT")
+    if tok.upper() != "ROOT":
+        raise toks.error(f"expected ROOT after HIERARCHY, got '{tok}'", line)
+    joints: list[_Joint] = []
+    _parse_joint(toks, joints, parent=-1, line=line)
+    nxt = toks.peek()
+    if nxt is None:
+        raise toks.error("missing MOTION section", toks.eof_line)
+    if nxt[0] == "}":
+        raise toks.error("unbalanced braces: '}' with no matching '{'", nxt[1])
+    if nxt[0].upper() == "ROOT":
+        raise toks.error("several ROOT joints are not supported", nxt[1])
+    return joints
+
+
+def _parse_joint(toks: _Tokens, joints: list[_Joint], parent: int, line: int) -> None:
+    """Parse one ROOT/JOINT (its keyword already consumed) and its children into ``joints``."""
+    name = " ".join(toks.rest_of_line(line))
+    if not name:
+        raise toks.error("joint without a name", line)
+    joint = _Joint(name=name, parent=parent, line=line)
+    index = len(joints)
+    joints.append(joint)
+    _open_brace(toks, name)
+    while True:
+        tok, tline = toks.next(f"'}}' closing joint '{name}'")
+        word = tok.upper()
+        if tok == "}":
+            break
+        if word == "OFFSET":
+            if joint.offset is not None:
+                raise toks.error(f"second OFFSET for joint '{name}'", tline)
+            joint.offset = _parse_offset(toks, tline)
+        elif word == "CHANNELS":
+            if joint.channels:
+                raise toks.error(f"second CHANNELS for joint '{name}'", tline)
+            joint.channels = _parse_channels(toks, tline)
+        elif word == "JOINT":
+            _parse_joint(toks, joints, parent=index, line=tline)
+        elif word == "END":
+            site = _parse_end_site(toks, tline)
+            if joint.end_site is None:
+                joint.end_site = site
+        else:
+            raise toks.error(_unexpected(tok, f"inside joint '{name}'"), tline)
+    if joint.offset is None:
+        raise toks.error(f"joint '{name}' has no OFFSET", line)
+
+
+def _unexpected(tok: str, where: str) -> str:
+    """Message for a token that does not belong where it was found."""
+    if tok.upper() == "MOTION":
+        return f"unbalanced braces: MOTION reached {where} (missing '}}')"
+    return f"unexpected '{tok}' {where}"
+
+
+def _open_brace(toks: _Tokens, name: str) -> None:
+    """Consume the '{' opening a block."""
+    tok, line = toks.next(f"'{{' opening '{name}'")
+    if tok != "{":
+        raise toks.error(f"expected '{{' after '{name}', got '{tok}'", line)
+
+
+def _parse_offset(toks: _Tokens, line: int) -> np.ndarray:
+    """Three numbers after OFFSET, on the OFFSET line. Returns [3] float64."""
+    vals = toks.rest_of_line(line)
+    if len(vals) != 3:
+        raise toks.error(f"malformed OFFSET: expected 3 numbers, got {len(vals)}", line)
+    try:
+        out = np.array([float(v) for v in vals], dtype=np.float64)
+    except ValueError:
+        raise toks.error(f"malformed OFFSET: non-numeric value in {' '.join(vals)}", line) from None
+    if not np.all(np.isfinite(out)):
+        raise toks.error("malformed OFFSET: value is NaN or infinite", line)
+    return out
+
+
+def _parse_channels(toks: _Tokens, line: int) -> list[tuple[str, int]]:
+    """``CHANNELS n name...``: list of (kind 'pos'|'rot', axis 0..2) in file order."""
+    tok, nline = toks.next("the channel count")
+    try:
+        count = int(tok)
+    except ValueError:
+        raise toks.error(f"CHANNELS count is not an integer: '{tok}'", nline) from None
+    if not 0 <= count <= 6:
+        raise toks.error(f"CHANNELS count must be 0 to 6, got {count}", nline)
+    out: list[tuple[str, int]] = []
+    for _ in range(count):
+        name, _ = toks.next(f"{count} channel names")
+        chan = _CHANNELS.get(name.lower())
+        if chan is None:
+            known = ", ".join(_CANONICAL.values())
+            raise toks.error(f"unknown channel '{name}' (known: {known})", line)
+        if chan in out:
+            raise toks.error(f"channel '{name}' listed twice", line)
+        out.append(chan)
+    return out
+
+
+def _parse_end_site(toks: _Tokens, line: int) -> np.ndarray:
+    """``End Site { OFFSET x y z }`` (the word End already consumed). Returns [3] float64."""
+    tok, sline = toks.next("'Site'")
+    if tok.upper() != "SITE":
+        raise toks.error(f"expected 'End Site', got 'End {tok}'", sline)
+    toks.rest_of_line(sline)
+    _open_brace(toks, "End Site")
+    offset: np.ndarray | None = None
+    while True:
+        tok, tline = toks.next("'}' closing End Site")
+        if tok == "}":
+            break
+        if tok.upper() == "OFFSET" and offset is None:
+            offset = _parse_offset(toks, tline)
+        else:
+            raise toks.error(_unexpected(tok, "inside End Site"), tline)
+    if offset is None:
+        raise toks.error("End Site has no OFFSET", line)
+    return offset
+
+
+# ----------------------------------------------------------------------------- motion
+
+
+def _parse_motion_header(toks: _Tokens) -> tuple[int, float]:
+    """``MOTION Frames: N Frame Time: t``; returns (N, t)."""
+    tok, line = toks.next("MOTION")
+    if tok.upper() != "MOTION":
+        raise toks.error(f"expected MOTION, got '{tok}'", line)
+    _expect_label(toks, ["Frames"])
+    tok, line = toks.next("the number of frames")
+    try:
+        num_frames = int(tok)
+    except ValueError:
+        raise toks.error(f"Frames is not an integer: '{tok}'", line) from None
+    if num_frames <= 0:
+        raise toks.error(f"no frames (Frames: {num_frames})", line)
+    _expect_label(toks, ["Frame", "Time"])
+    tok, line = toks.next("the frame time")
+    try:
+        frame_time = float(tok)
+    except ValueError:
+        raise toks.error(f"Frame Time is not a number: '{tok}'", line) from None
+    if not (np.isfinite(frame_time) and frame_time > 0):
+        raise toks.error(f"Frame Time must be positive, got {tok}", line)
+    return num_frames, frame_time
+
+
+def _expect_label(toks: _Tokens, words: list[str]) -> None:
+    """Consume a label such as ``Frame Time:``; the colon may be attached or separate."""
+    label = " ".join(words) + ":"
+    for i, word in enumerate(words):
+        tok, line = toks.next(f"'{label}'")
+        last = i == len(words) - 1
+        if tok.lower() == word.lower() + ":" and last:
+            return
+        if tok.lower() != word.lower():
+            raise toks.error(f"expected '{label}', got '{tok}'", line)
+    toks.expect(":")
+
+
+def _num_channels(joints: list[_Joint]) -> int:
+    """Total channel values per frame."""
+    return sum(len(j.channels) for j in joints)
+
+
+def _parse_frames(
+    lines: list[str], header_line: int, num_frames: int, num_channels: int, path: str
+) -> np.ndarray:
+    """Frame values after the MOTION header (which ends on 1-based ``header_line``).
+
+    Blank lines are skipped. Returns [num_frames, num_channels] float64.
+    """
+    if num_channels == 0:
+        raise MocapError("the skeleton has no channels", path, header_line)
+    numbered = [(i + 1, s) for i, s in enumerate(lines[header_line:], start=header_line)]
+    rows = [(n, s) for n, s in numbered if s.strip()]
+    if len(rows) != num_frames:
+        _check_frame_count(rows, num_frames, num_channels, len(lines) + 1, path)
+    try:
+        text = "\n".join(s for _, s in rows)
+        data = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        data = None
+    if data is None or data.shape != (num_frames, num_channels) or not np.isfinite(data).all():
+        _scan_frames(rows, num_channels, path)
+        raise MocapError("cannot parse the frame values", path, rows[0][0])
+    return data
+
+
+def _check_frame_count(
+    rows: list[tuple[int, str]], num_frames: int, num_channels: int, eof_line: int, path: str
+) -> None:
+    """Raise for a frame count that differs from ``Frames:``, locating the problem."""
+    got = len(rows)
+    if got > num_frames:
+        extra_line = rows[num_frames][0]
+        raise MocapError(f"expected {num_frames} frames (Frames:), got {got}", path, extra_line)
+    _scan_frames(rows[:-1], num_channels, path)
+    if rows and len(rows[-1][1].split()) != num_channels:
+        line, text = rows[-1]
+        raise MocapError(
+            f"file ends early: expected {num_frames} frames, got {got - 1} complete ones; "
+            f"last line has {len(text.split())} of {num_channels} channel values",
+            path,
+            line,
+        )
+    raise MocapError(f"file ends early: expected {num_frames} frames, got {got}", path, eof_line)
+
+
+def _scan_frames(rows: list[tuple[int, str]], num_channels: int, path: str) -> None:
+    """Check frame lines one by one; raise MocapError at the first bad one."""
+    for line, text in rows:
+        vals = text.split()
+        if len(vals) != num_channels:
+            raise MocapError(f"expected {num_channels} channel values, got {len(vals)}", path, line)
+        for v in vals:
+            try:
+                if "_" in v:  # float() accepts "1_0"; BVH and numpy's parser do not
+                    raise ValueError(v)
+                x = float(v)
+            except ValueError:
+                raise MocapError(f"non-numeric channel value '{v}'", path, line) from None
+            if not np.isfinite(x):
+                raise MocapError(f"channel value '{v}' is NaN or infinite", path, line)
+
+
+# ----------------------------------------------------------------------------- units
+
+
+def _joint_points(joints: list[_Joint], rot: np.ndarray | None = None) -> np.ndarray:
+    """Positions of joints and End Sites in file units, root at its OFFSET. [N, 3].
+
+    ``rot`` [J, 4] gives one frame's local rotations (w, x, y, z); None is the rest pose.
+    """
+    pos = np.zeros((len(joints), 3))
+    world = np.zeros((len(joints), 3, 3))
+    sites = []
+    for i, j in enumerate(joints):
+        assert j.offset is not None
+        local = np.eye(3) if rot is None else _quat_to_matrix(rot[i])
+        if j.parent < 0:
+            pos[i], world[i] = j.offset, local
+        else:
+            pos[i] = pos[j.parent] + world[j.parent] @ j.offset
+            world[i] = world[j.parent] @ local
+        if j.end_site is not None:
+            sites.append(pos[i] + world[i] @ j.end_site)
+    return np.concatenate([pos, np.reshape(sites, (-1, 3))])
+
+
+def _height(points: np.ndarray) -> float:
+    """Extent along the file's Y (up) axis of points [N, 3]."""
+    return float(np.ptp(points[:, 1]))
+
+
+def _unit_for_height(h: float) -> str | None:
+    """Unit name whose plausible human-height range holds ``h`` (file units), else None."""
+    for lo, hi, name in _HEIGHT_RANGES:
+        if lo <= h <= hi:
+            return name
+    return None
+
+
+def _detect_units(joints: list[_Joint], first_rot: np.ndarray, path: str) -> str:
+    """Unit name from the skeleton's standing height; MocapError if it fits no known unit.
+
+    The height proxy is the Y extent of the rest pose (identity rotations). Some files lay the
+    rest skeleton along another axis (LaFAN1: along X, Y extent ~6 cm), so when that fits no
+    unit, the Y extent of the first frame's pose (``first_rot`` [J, 4]) is tried.
+    """
+    rest = _height(_joint_points(joints))
+    units = _unit_for_height(rest)
+    if units is not None:
+        return units
+    posed = _height(_joint_points(joints, first_rot))
+    units = _unit_for_height(posed)
+    if units is not None:
+        return units
+    raise MocapError(
+        f"cannot detect the length units (skeleton height {rest:.4g} in the rest pose, "
+        f"{posed:.4g} in frame 1, file units); pass units explicitly, one of: "
+        f"{', '.join(UNIT_SCALES)}",
+        path,
+    )
+
+
+# ----------------------------------------------------------------------------- rotations
+
+
+def _axis_quat(angle_deg: np.ndarray, axis: int) -> np.ndarray:
+    """Quaternions [F, 4] (w, x, y, z) of rotations by ``angle_deg`` [F] about one axis."""
+    half = np.radians(angle_deg) * 0.5
+    q = np.zeros(angle_deg.shape + (4,))
+    q[:, 0] = np.cos(half)
+    q[:, 1 + axis] = np.sin(half)
+    return q
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of quaternions [..., 4] (w, x, y, z); matches R_a @ R_b."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix [3, 3] of a unit quaternion [4] (w, x, y, z)."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _make_continuous(q: np.ndarray) -> np.ndarray:
+    """Flip signs so consecutive quaternions of [F, J, 4] have dot >= 0; frame 0 gets w >= 0."""
+    first = np.where(q[:1, :, :1] < 0, -1.0, 1.0)
+    dots = np.sum(q[1:] * q[:-1], axis=-1, keepdims=True)
+    steps = np.where(dots < 0, -1.0, 1.0)
+    signs = np.cumprod(np.concatenate([first, steps], axis=0), axis=0)
+    return q * signs
+
+
+def _joint_rotations(joints: list[_Joint], data: np.ndarray) -> np.ndarray:
+    """Local rotations [F, J, 4] from frame values [F, C]; intrinsic, channel order."""
+    frames = data.shape[0]
+    rot = np.zeros((frames, len(joints), 4))
+    rot[:, :, 0] = 1.0
+    col = 0
+    for j, joint in enumerate(joints):
+        for kind, axis in joint.channels:
+            if kind == "rot":
+                rot[:, j] = _quat_mul(rot[:, j], _axis_quat(data[:, col], axis))
+            col += 1
+    rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
+    return _make_continuous(rot)
+
+
+def _root_positions(root: _Joint, data: np.ndarray) -> np.ndarray:
+    """Root translation [F, 3] in file units: position channels replace the OFFSET axes."""
+    assert root.offset is not None
+    pos = np.tile(root.offset, (data.shape[0], 1))
+    for col, (kind, axis) in enumerate(root.channels):
+        if kind == "pos":
+            pos[:, axis] = data[:, col]
+    return pos
+
+
+def _build(
+    path: str,
+    joints: list[_Joint],
+    data: np.ndarray,
+    rot: np.ndarray,
+    frame_time: float,
+    units: str,
+) -> BvhMotion:
+    """Assemble the BvhMotion from frame values [F, C] and rotations [F, J, 4] (lengths to m)."""
+    scale = UNIT_SCALES[units]
+    offsets = np.array([j.offset for j in joints], dtype=np.float64) * scale
+    sites = {i: j.end_site * scale for i, j in enumerate(joints) if j.end_site is not None}
+    return BvhMotion(
+        path=path,
+        names=[j.name for j in joints],
+        parents=[j.parent for j in joints],
+        offsets_m=offsets,
+        end_sites_m=sites,
+        root_pos_m=_root_positions(joints[0], data) * scale,
+        rot_l=rot,
+        fps=1.0 / frame_time,
+        units=units,
+        scale=scale,
+    )

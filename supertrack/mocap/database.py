@@ -1,0 +1,152 @@
+"""Load motion files into clips in the project's frame, and hold them as a database.
+
+Every clip comes out Z-up, in metres, resampled to 60 Hz; cyclic clips are made seamless.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from supertrack.errors import SupertrackError
+from supertrack.mocap import bvh, deepmimic
+from supertrack.mocap.skeleton import Clip, Skeleton, make_seamless, resample, resample_at, y_up_to_z_up
+from supertrack.mocap.sources import DataSource, Progress, resolve
+
+FPS = 60.0
+_DOFS = {"none": "free", "spherical": "ball", "revolute": "hinge", "fixed": "fixed"}
+
+
+@dataclass
+class Database:
+    """Clips on one skeleton, with per-clip sampling weights and tags.
+
+    Fields: ``clips``; ``weights [C]`` (default: each clip's duration, i.e. uniform over frames);
+    ``tags``: a set of words per clip (its kind, folder and name); ``kind``: 'deepmimic' | 'bvh';
+    ``character_file``: the DeepMimic character file, if any.
+    """
+
+    clips: list[Clip]
+    weights: list[float]
+    tags: list[set[str]] = field(default_factory=list)
+    kind: str = "bvh"
+    character_file: Path | None = None
+
+    @property
+    def skeleton(self) -> Skeleton:
+        return self.clips[0].skeleton
+
+    @property
+    def num_frames(self) -> int:
+        return sum(c.num_frames for c in self.clips)
+
+    def select(self, tag: str) -> Database:
+        """The clips carrying ``tag``; ``SupertrackError`` if none does."""
+        keep = [i for i, t in enumerate(self.tags) if tag in t]
+        if not keep:
+            known = sorted(set().union(*self.tags))
+            raise SupertrackError(f"no clip has tag {tag!r}; known tags: {known}")
+        return Database([self.clips[i] for i in keep], [self.weights[i] for i in keep],
+                        [self.tags[i] for i in keep], self.kind, self.character_file)
+
+
+def skeleton_from_deepmimic(character: deepmimic.DeepMimicCharacter) -> Skeleton:
+    """The DeepMimic character's joint tree (Y-up, as in the file)."""
+    for j in character.joints:
+        if np.abs(j.attach_theta).max() > 1e-9:
+            raise SupertrackError(f"{character.path}: joint {j.name!r} has a rotated frame (AttachTheta), "
+                                  "which is not supported")
+    axes = torch.tensor(np.tile(deepmimic.REVOLUTE_AXIS, (len(character.joints), 1)), dtype=torch.float64)
+    return Skeleton(
+        names=[j.name for j in character.joints],
+        parents=[j.parent for j in character.joints],
+        offsets=torch.tensor(np.stack([j.attach for j in character.joints]), dtype=torch.float64),
+        dofs=[_DOFS[j.type] for j in character.joints],
+        hinge_axes=axes,
+    )
+
+
+def load_deepmimic(path: Path, character: deepmimic.DeepMimicCharacter, skel_y: Skeleton) -> Clip:
+    """A DeepMimic motion as a 60 Hz Z-up clip (its per-frame ``dt`` may vary)."""
+    m = deepmimic.read_motion(path, character)
+    skel, root, rot = y_up_to_z_up(skel_y, torch.tensor(m.root_pos), torch.tensor(m.rot_l))
+    times = np.concatenate([[0.0], np.cumsum(m.dt[:-1])])  # [F] time of each frame
+    if len(times) > 1 and np.any(np.diff(times) <= 0):
+        raise SupertrackError(f"{path}: frame times must increase (dt > 0 before the last frame)")
+    src_fps = (len(times) - 1) / times[-1] if times[-1] > 0 else FPS
+    clip = Clip(m.name, skel, root, rot, fps=src_fps, cyclic=m.cyclic, source=str(path),
+                source_fps=float(round(src_fps, 3)), units="m")
+    if len(times) > 1:
+        # Fractional source frame index of each 60 Hz sample, through the (maybe uneven) times.
+        t60 = np.arange(0.0, times[-1] + 1e-9, 1.0 / FPS)
+        pos = np.interp(t60, times, np.arange(len(times), dtype=np.float64))
+        clip = resample_at(clip, torch.tensor(pos), FPS)
+    return make_seamless(clip)
+
+
+def load_bvh(path: Path, units: str | None = None) -> Clip:
+    """A BVH take as a 60 Hz Z-up clip. All non-root joints are 3-DoF."""
+    m = bvh.read_bvh(path, units)
+    n = len(m.names)
+    skel_y = Skeleton(
+        names=list(m.names), parents=list(m.parents),
+        offsets=torch.tensor(m.offsets_m, dtype=torch.float64),
+        dofs=["free"] + ["ball"] * (n - 1),
+        hinge_axes=torch.tensor([[1.0, 0.0, 0.0]] * n, dtype=torch.float64),
+        end_sites={j: torch.tensor(v, dtype=torch.float64) for j, v in m.end_sites_m.items()},
+    )
+    skel_y.offsets[0] = 0.0  # the root's translation is in root_pos
+    skel, root, rot = y_up_to_z_up(skel_y, torch.tensor(m.root_pos_m), torch.tensor(m.rot_l))
+    clip = Clip(Path(path).stem, skel, root, rot, fps=m.fps, source=str(path), source_fps=m.fps,
+                units=m.units)
+    return resample(clip, FPS)
+
+
+def _same_skeleton(a: Skeleton, b: Skeleton) -> bool:
+    return a.names == b.names and a.parents == b.parents and torch.allclose(a.offsets, b.offsets, atol=1e-3)
+
+
+def load_database(spec: str | list[str], units: str | None = None, progress: Progress = print) -> Database:
+    """Resolve a data spec (see :func:`supertrack.mocap.sources.resolve`) and load every clip."""
+    source: DataSource = resolve(spec, progress)
+    clips: list[Clip] = []
+    if source.kind == "deepmimic":
+        character = deepmimic.read_character(source.character)
+        skel_y = skeleton_from_deepmimic(character)
+        clips = [load_deepmimic(p, character, skel_y) for p in source.paths]
+    else:
+        clips = [load_bvh(p, units) for p in source.paths]
+        for c in clips[1:]:
+            if not _same_skeleton(c.skeleton, clips[0].skeleton):
+                raise SupertrackError(f"{c.source}: its skeleton differs from {clips[0].source}'s; "
+                                      "one database holds one skeleton")
+    tags = [{source.kind, c.name, Path(c.source).parent.name} for c in clips]
+    weights = [max(c.duration, 1.0 / FPS) for c in clips]
+    return Database(clips, weights, tags, source.kind, source.character)
+
+
+def clip_summary(clip: Clip) -> dict:
+    """What ``supertrack data inspect`` prints for one clip."""
+    return {
+        "clip": clip.name,
+        "source": clip.source,
+        "frames_60hz": clip.num_frames,
+        "source_fps": round(clip.source_fps, 3),
+        "duration_s": round(clip.duration, 3),
+        "joints": clip.skeleton.num_joints,
+        "units": clip.units,
+        "cyclic": clip.cyclic,
+        "height_m": round(float(_standing_height(clip)), 3),
+    }
+
+
+def _standing_height(clip: Clip) -> float:
+    from supertrack.mocap.skeleton import forward_kinematics
+
+    pos, _ = forward_kinematics(clip.skeleton, clip.root_pos[:1].double(), clip.rot_l[:1].double())
+    z = pos[0, :, 2]
+    return float(z.max() - z.min()) if math.isfinite(float(z.max())) else float("nan")

@@ -1,0 +1,75 @@
+"""Shared fixtures: a small synthetic humanoid skeleton and clip, built in code (no data files)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from supertrack.math.quat import quat_from_euler
+from supertrack.mocap.skeleton import Clip, Skeleton
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+_JOINTS = [  # name, parent, offset (m, Z up, facing -Y)
+    ("pelvis", None, (0, 0, 0)),
+    ("spine", "pelvis", (0, 0, 0.1)),
+    ("chest", "spine", (0, 0, 0.2)),
+    ("neck", "chest", (0, 0, 0.25)),
+    ("head", "neck", (0, 0, 0.1)),
+    ("l_hip", "pelvis", (0.1, 0, -0.05)),
+    ("l_knee", "l_hip", (0, 0, -0.42)),
+    ("l_ankle", "l_knee", (0, 0, -0.42)),
+    ("l_toe", "l_ankle", (0, -0.12, -0.06)),
+    ("r_hip", "pelvis", (-0.1, 0, -0.05)),
+    ("r_knee", "r_hip", (0, 0, -0.42)),
+    ("r_ankle", "r_knee", (0, 0, -0.42)),
+    ("r_toe", "r_ankle", (0, -0.12, -0.06)),
+    ("l_shoulder", "chest", (0.18, 0, 0.2)),
+    ("l_elbow", "l_shoulder", (0.28, 0, 0)),
+    ("l_wrist", "l_elbow", (0.25, 0, 0)),
+    ("r_shoulder", "chest", (-0.18, 0, 0.2)),
+    ("r_elbow", "r_shoulder", (-0.28, 0, 0)),
+    ("r_wrist", "r_elbow", (-0.25, 0, 0)),
+]
+_END_SITES = {"head": (0, 0, 0.15), "l_toe": (0, -0.06, 0), "r_toe": (0, -0.06, 0),
+              "l_wrist": (0.08, 0, 0), "r_wrist": (-0.08, 0, 0)}
+
+
+def synthetic_skeleton() -> Skeleton:
+    names = [j[0] for j in _JOINTS]
+    parents = [-1 if p is None else names.index(p) for _, p, _ in _JOINTS]
+    offsets = torch.tensor([o for _, _, o in _JOINTS], dtype=torch.float64)
+    dofs = ["free"] + ["ball"] * (len(names) - 1)
+    axes = torch.zeros(len(names), 3, dtype=torch.float64)
+    axes[:, 0] = 1.0
+    ends = {names.index(k): torch.tensor(v, dtype=torch.float64) for k, v in _END_SITES.items()}
+    return Skeleton(names, parents, offsets, dofs, axes, ends)
+
+
+def synthetic_clip(frames: int = 120, fps: float = 60.0, cyclic: bool = False) -> Clip:
+    """A gentle walk-like motion: legs swing about X, arms sway, the root moves along -Y."""
+    skel = synthetic_skeleton()
+    t = torch.arange(frames, dtype=torch.float64) / fps
+    phase = 2 * math.pi * t  # one cycle a second
+    euler = torch.zeros(frames, skel.num_joints, 3, dtype=torch.float64)
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        euler[:, skel.index(f"{side}_hip"), 0] = 0.4 * sign * torch.sin(phase)
+        euler[:, skel.index(f"{side}_knee"), 0] = 0.3 * (1 - torch.cos(phase + sign * 1.0))
+        euler[:, skel.index(f"{side}_shoulder"), 1] = sign * (1.2 + 0.1 * torch.sin(phase))
+    rot_l = quat_from_euler(euler, "xyz")
+    root = torch.stack((0 * t, -1.0 * t, 0.95 + 0.02 * torch.sin(2 * phase)), dim=-1)
+    return Clip("synthetic", skel, root, rot_l, fps, cyclic=cyclic, source="<synthetic>",
+                source_fps=fps)
+
+
+@pytest.fixture
+def skeleton() -> Skeleton:
+    return synthetic_skeleton()
+
+
+@pytest.fixture
+def clip() -> Clip:
+    return synthetic_clip()
