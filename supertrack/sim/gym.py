@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import mujoco
@@ -26,7 +27,7 @@ from mujoco import rollout
 from torch import Tensor
 
 from supertrack.character.character import Character
-from supertrack.character.kinematics import JointLayout, body_states, joint_coordinates
+from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import Reference
 from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
 from supertrack.state import BodyState
@@ -100,22 +101,24 @@ def _geom_lowest(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) 
     return float(low.min())
 
 
-class Gym:
-    """N characters tracking a :class:`Reference` with a policy; see the module docstring."""
+class GymShard:
+    """Characters tracking a :class:`Reference`, stepped in the calling thread; see the module
+    docstring. :class:`Gym` runs one shard per thread."""
 
-    def __init__(self, character: Character, reference: Reference, config: GymConfig | None = None):
+    def __init__(self, character: Character, reference: Reference, config: GymConfig, characters: int,
+                 seed: int, lift: Tensor | None = None):
         self.character = character
         self.ref = reference
-        self.cfg = config or GymConfig()
-        n = self.cfg.characters
+        self.cfg = config
+        n = characters
         base = mujoco.MjModel.from_xml_string(character.mjcf)
         if abs(base.opt.timestep * self.cfg.substeps * reference.fps - 1.0) > 1e-6:
             raise ValueError("physics step x substeps must equal the reference frame time")
         self.model = base
         self.models = [copy.copy(base) for _ in range(n)]
-        self.datas = [mujoco.MjData(base) for _ in range(max(1, self.cfg.threads))]
-        self.pool = rollout.Rollout(nthread=self.cfg.threads) if self.cfg.threads > 1 else None
-        self.layout = JointLayout.of(character)
+        self.data = mujoco.MjData(base)
+        self.kin = Kinematics(character)
+        self.layout = self.kin.layout
         self._spring_adr = self._spring_addresses()
         self.nstate = mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         self.ncontrol = base.nv
@@ -124,8 +127,8 @@ class Gym:
         self._sensor = np.zeros((n, self.cfg.substeps, 0))
         self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
         self._kd_dof = self._dof_damping(base)
-        self.gen = torch.Generator().manual_seed(self.cfg.seed)
-        self.lift = self._reference_lift(base)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.lift = _reference_lift(base, self.kin, reference) if lift is None else lift
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
         self.sim: BodyState | None = None
@@ -147,20 +150,6 @@ class Gym:
 
     def _dof_damping(self, model: mujoco.MjModel) -> np.ndarray:
         return np.asarray(model.dof_damping, dtype=np.float64).copy()
-
-    def _reference_lift(self, model: mujoco.MjModel) -> Tensor:
-        """``[F]`` height to add to each reference frame so that no geom is below the floor."""
-        data = mujoco.MjData(model)
-        geoms = np.nonzero(model.geom_bodyid > 0)[0]
-        ref = self.ref
-        qpos, _ = joint_coordinates(self.character, ref.state[:, 0], ref.joint_rot.double(),
-                                    ref.joint_vel.double())
-        lift = np.zeros(ref.num_frames)
-        for f in range(ref.num_frames):
-            data.qpos[:] = qpos[f].numpy()
-            mujoco.mj_kinematics(model, data)
-            lift[f] = max(0.0, -_geom_lowest(model, data, geoms))
-        return torch.tensor(lift, dtype=torch.float32)
 
     # -- episodes ----------------------------------------------------------------------------
     def sample_starts(self, count: int) -> tuple[Tensor, Tensor]:
@@ -184,7 +173,7 @@ class Gym:
         row, _ = self.ref.frame_index(clip, frame)
         root = kin[:, 0].map(torch.Tensor.double)
         root.pos[:, 2] += self.lift[row].double()
-        qpos, qvel = joint_coordinates(self.character, root, jrot.double(), jvel.double())
+        qpos, qvel = self.kin.joint_coordinates(root, jrot.double(), jvel.double())
         ids = idx.numpy()
         self.state[ids, 0] = 0.0
         self.state[ids, 1 : 1 + self.layout.nq] = qpos.numpy()
@@ -198,13 +187,13 @@ class Gym:
         nq, nv = self.layout.nq, self.layout.nv
         qpos = torch.from_numpy(self.state[:, 1 : 1 + nq])
         qvel = torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
-        return body_states(self.character, qpos, qvel).map(lambda t: t.float())
+        return self.kin.body_states(qpos, qvel).map(lambda t: t.float())
 
     def _merge_state(self, idx: Tensor) -> BodyState:
         nq, nv = self.layout.nq, self.layout.nv
         qpos = torch.from_numpy(self.state[idx.numpy(), 1 : 1 + nq])
         qvel = torch.from_numpy(self.state[idx.numpy(), 1 + nq : 1 + nq + nv])
-        fresh = body_states(self.character, qpos, qvel).map(lambda t: t.float())
+        fresh = self.kin.body_states(qpos, qvel).map(lambda t: t.float())
         for name in ("pos", "vel", "rot", "ang"):
             getattr(self.sim, name)[idx] = getattr(fresh, name)
         return self.sim
@@ -233,8 +222,8 @@ class Gym:
 
     def _apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
         """Joint spring rest positions <- target rotations; ``qfrc_applied`` <- kd * target velocity."""
-        qpos_t, qvel_t = joint_coordinates(
-            self.character, _zero_root(target_rot.shape[0]), target_rot.double(), target_vel.double()
+        qpos_t, qvel_t = self.kin.joint_coordinates(
+            _zero_root(target_rot.shape[0]), target_rot.double(), target_vel.double()
         )
         springs = qpos_t.numpy()
         for i, m in enumerate(self.models):
@@ -243,8 +232,7 @@ class Gym:
 
     def _physics(self) -> None:
         """``substeps`` physics steps of every character, in MuJoCo's thread pool."""
-        run_physics(self.pool, self.models, self.datas, self.state, self._control, self._out,
-                    self._sensor, self.cfg.threads)
+        run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
         self.state[:] = self._out[:, -1]
 
     def _record(self, sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> None:
@@ -287,6 +275,63 @@ class Gym:
             ))
         self.reset(idx)
         return episodes
+
+
+class Gym:
+    """``config.characters`` characters in ``config.threads`` shards, each stepped by its own thread
+    (MuJoCo releases the GIL while it steps, so one shard's physics runs while another's Python
+    does its bookkeeping). ``step(policy)`` steps all of them and returns the finished episodes.
+    """
+
+    def __init__(self, character: Character, reference: Reference, config: GymConfig | None = None):
+        self.character = character
+        self.ref = reference
+        self.cfg = cfg = config or GymConfig()
+        k = max(1, min(cfg.threads, cfg.characters))
+        sizes = [cfg.characters // k + (1 if i < cfg.characters % k else 0) for i in range(k)]
+        first = GymShard(character, reference, cfg, sizes[0], cfg.seed * 1000)
+        self.shards = [first] + [GymShard(character, reference, cfg, n, cfg.seed * 1000 + i, first.lift)
+                                 for i, n in enumerate(sizes[1:], start=1)]
+        self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
+
+    @property
+    def num_characters(self) -> int:
+        return self.cfg.characters
+
+    def step(self, policy: Policy = zero_policy, steps: int = 1) -> list[Episode]:
+        """``steps`` control steps of every character; the episodes that finished, shard by shard.
+
+        Shards run freely through their ``steps`` (no lockstep), so that one shard's Python work
+        overlaps another's physics.
+        """
+        if self.executor is None:
+            return _run_shard(self.shards[0], policy, steps)
+        futures = [self.executor.submit(_run_shard, s, policy, steps) for s in self.shards]
+        return [ep for f in futures for ep in f.result()]
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True)
+
+
+def _run_shard(shard: GymShard, policy: Policy, steps: int) -> list[Episode]:
+    out: list[Episode] = []
+    for _ in range(steps):
+        out += shard.step(policy)
+    return out
+
+
+def _reference_lift(model: mujoco.MjModel, kin: Kinematics, ref: Reference) -> Tensor:
+    """``[F]`` height to add to each reference frame so that no geom is below the floor."""
+    data = mujoco.MjData(model)
+    geoms = np.nonzero(model.geom_bodyid > 0)[0]
+    qpos, _ = kin.joint_coordinates(ref.state[:, 0], ref.joint_rot.double(), ref.joint_vel.double())
+    lift = np.zeros(ref.num_frames)
+    for f in range(ref.num_frames):
+        data.qpos[:] = qpos[f].numpy()
+        mujoco.mj_kinematics(model, data)
+        lift[f] = max(0.0, -_geom_lowest(model, data, geoms))
+    return torch.tensor(lift, dtype=torch.float32)
 
 
 def run_physics(pool, models, datas, state, control, out, sensor, threads: int) -> None:
