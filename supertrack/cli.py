@@ -76,16 +76,120 @@ def cmd_bench_gym(args: argparse.Namespace) -> None:
         _print_json(result)
 
 
-# -- demo ------------------------------------------------------------------------------------
-def cmd_demo(args: argparse.Namespace) -> None:
-    from supertrack.bench.gym import bench_gym
+# -- train ----------------------------------------------------------------------------------
+def cmd_train(args: argparse.Namespace) -> None:
+    from pathlib import Path
 
-    threads = _setup_threads(None)
-    print(f"demo: data {args.data} (fetched on first use), zero policy in the gym for {args.seconds:.0f} s")
-    _, char, _, gym = build_world(args.data, 64, threads)
-    result = bench_gym(gym, args.seconds)
-    print(f"{char.name}: {result['samples_per_s']:,.0f} samples/s; plain PD on the mocap survives "
-          f"{result['normalized_episode_length']} of a 512-frame episode on average")
+    from supertrack.character.reference import build_reference
+    from supertrack.character.registry import get_character
+    from supertrack.learn.config import load_yaml, preset
+    from supertrack.learn.trainer import Trainer
+    from supertrack.mocap.database import load_database
+
+    out = Path(args.out)
+    if args.resume:
+        if not (out / "config.yaml").exists():
+            raise SupertrackError(f"--resume: {out} holds no run (no config.yaml)")
+        cfg = load_yaml(out / "config.yaml")
+    else:
+        if (out / "checkpoint.pt").exists():
+            raise SupertrackError(f"{out} already holds a run: pass --resume to continue it, or another --out")
+        cfg = preset(args.preset)
+        cfg.data = [args.data] if isinstance(args.data, str) else list(args.data)
+        cfg.seed = args.seed
+        cfg.gym.seed = args.seed
+        if args.characters:
+            cfg.gym.characters = args.characters
+    if args.minutes is None and args.iterations is None:
+        raise SupertrackError("give a budget: --minutes M or --iterations N")
+    db = load_database(cfg.data)
+    char = get_character(cfg.character, db)
+    ref = build_reference(db.clips, char, db.weights)
+    print(f"train: {char.name} on {', '.join(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
+          f"{cfg.gym.characters} characters; run folder {out}", flush=True)
+    trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
+    result = trainer.run(minutes=args.minutes, iterations=args.iterations)
+    print(f"done: {result['iterations']} iterations, {result['samples']:,} samples; checkpoint in {out}")
+    if args.json:
+        _print_json({k: v for k, v in result.items()})
+
+
+# -- eval -----------------------------------------------------------------------------------
+def cmd_eval(args: argparse.Namespace) -> None:
+    from supertrack.eval.evaluate import EvalConfig, evaluate
+    from supertrack.eval.run import open_run
+    from supertrack.sim.gym import GymConfig, zero_policy
+
+    _setup_threads(1)
+    if args.run is None:
+        if args.policy != "zero":
+            raise SupertrackError("give a RUN folder (or --policy zero with --data)")
+        db, char, ref, _ = build_world(args.data or DEFAULT_DATA, 1, 1)
+        gym_cfg, policy, name = GymConfig(), zero_policy, "zero"
+    else:
+        run = open_run(args.run, args.data)
+        char, ref, gym_cfg = run.character, run.reference, run.config.gym
+        policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
+    print(f"eval: {name} policy on {', '.join(ref.names)}, {args.episodes} episodes, up to {args.max_seconds:.0f} s",
+          flush=True)
+    result = evaluate(char, ref, policy, gym_cfg, EvalConfig(args.episodes, args.max_seconds, args.seed),
+                      progress=lambda m: print(m, flush=True))
+    result = {"policy": name, "run": args.run, "clips": ref.names, **result}
+    s = result["survival"]
+    print(f"normalised episode length {result['normalized_episode_length']:.3f} "
+          f"(+-{result['normalized_episode_length_ci95']:.3f}); survival "
+          + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
+          + f"; position error {result['pos_err_w_m']:.3f} m world, {result['pos_err_l_m']:.3f} m local; "
+          f"joint rotation error {result['rot_err_rad']:.3f} rad")
+    if args.json:
+        _print_json(result)
+
+
+def cmd_bench_world_model(args: argparse.Namespace) -> None:
+    from supertrack.bench.world_model import bench_world_model
+    from supertrack.eval.run import open_run
+
+    _setup_threads(1)
+    run = open_run(args.run)
+    print(f"bench world-model: {args.run} (iteration {run.iteration}), {args.windows} windows", flush=True)
+    result = bench_world_model(run, args.windows)
+    print(f"after 8 frames: {result['pos_err_m_8']:.4f} m (constant velocity {result['const_vel_pos_err_m_8']:.4f} m,"
+          f" ratio {result['ratio_8']:.3f}); after 32 frames: {result['pos_err_m_32']:.4f} m "
+          f"(constant velocity {result['const_vel_pos_err_m_32']:.4f} m, ratio {result['ratio_32']:.3f})")
+    if args.json:
+        _print_json(result)
+
+
+# -- demo ---------------------------------------------------------------------------------
+def cmd_demo(args: argparse.Namespace) -> None:
+    import time
+
+    t0 = time.time()
+    out = args.out
+    print(f"demo: train SuperTrack on {args.data} for {args.minutes:g} minutes (cpu preset; the first run "
+          "fetches the data and compiles the networks, about a minute), then evaluate it and plain PD.\n",
+          flush=True)
+    if os.path.exists(os.path.join(out, "checkpoint.pt")):
+        raise SupertrackError(f"{out} already holds a run: remove it or pass --out")
+    cmd_train(argparse.Namespace(data=args.data, preset="cpu", minutes=args.minutes, iterations=None, out=out,
+                                 resume=False, seed=0, characters=None, json=False))
+    print("\nevaluating the trained policy (32 episodes, 10 s each at most):", flush=True)
+    cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="trained", seed=0,
+                                json=False))
+    print("\nand plain PD towards the mocap (the floor), on the same starts:", flush=True)
+    cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="zero", seed=0,
+                                json=False))
+    print(f"""
+demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
+  config.yaml     the resolved settings of the run
+  character.xml   the simulated character (MuJoCo MJCF)
+  metrics.jsonl   one line per log step: iteration, samples, normalised episode length, every loss term
+  tb/             the same for TensorBoard (tensorboard --logdir {out}/tb)
+  checkpoint.pt   the networks; continue with: supertrack train --out {out} --resume --minutes 30
+What the figures mean: normalised episode length is how much of a 512-frame (8.5 s) episode the
+character lasts before its head is 25 cm off the mocap's; survival S(t) is the fraction of
+characters still up after t seconds; position error is the mean distance between simulated and
+mocap bodies. A few minutes of training on a CPU is a start: see README.md for 30-minute figures.""")
 
 
 # -- parser ----------------------------------------------------------------------------------
@@ -110,9 +214,38 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bg.set_defaults(fn=cmd_bench_gym)
 
-    demo = sub.add_parser("demo", help="the main job on the default dataset")
+    tr = sub.add_parser("train", help="train a SuperTrack world model and policy")
+    tr.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
+    tr.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="network and batch sizes")
+    tr.add_argument("--minutes", type=float, default=None, help="wall-clock budget of this call")
+    tr.add_argument("--iterations", type=int, default=None, help="iteration budget of this call")
+    tr.add_argument("--out", default="runs/latest", help="run folder (default runs/latest)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    tr.add_argument("--seed", type=int, default=0, help="random seed")
+    tr.add_argument("--characters", type=int, default=None, help="gym characters (default: the preset's)")
+    tr.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    tr.set_defaults(fn=cmd_train)
+
+    ev = sub.add_parser("eval", help="survival, episode length and tracking error of a policy")
+    ev.add_argument("run", nargs="?", default=None, help="run folder (optional with --policy zero)")
+    ev.add_argument("--data", default=None, help="data to track (default: the run's)")
+    ev.add_argument("--episodes", type=int, default=64, help="evaluation episodes (default 64)")
+    ev.add_argument("--max-seconds", type=float, default=60.0, help="survival horizon (default 60)")
+    ev.add_argument("--policy", choices=["trained", "zero"], default="trained", help="zero: plain PD floor")
+    ev.add_argument("--seed", type=int, default=0, help="random starts (same seed, same numbers)")
+    ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    ev.set_defaults(fn=cmd_eval)
+
+    bw = bench.add_parser("world-model", help="open-loop world-model error against constant velocity")
+    bw.add_argument("run", help="run folder")
+    bw.add_argument("--windows", type=int, default=512, help="rollout windows (default 512)")
+    bw.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bw.set_defaults(fn=cmd_bench_world_model)
+
+    demo = sub.add_parser("demo", help="the main job on the default dataset: train briefly, then evaluate")
     demo.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
-    demo.add_argument("--seconds", type=float, default=10.0, help="gym time (default 10)")
+    demo.add_argument("--minutes", type=float, default=5.0, help="training time (default 5)")
+    demo.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     demo.set_defaults(fn=cmd_demo)
     return p
 

@@ -87,6 +87,24 @@ def _ang_diff(q: Tensor, prev: Tensor, nxt: Tensor, fps: float) -> Tensor:
     return quat_to_rotvec(quat_mul(ext[2:], quat_conj(ext[:-2]))) * (0.5 * fps)
 
 
+def joint_targets(character: Character, kin: BodyState) -> tuple[Tensor, Tensor]:
+    """Joint rotations (body ``j+1`` in its parent's frame) and joint angular velocities (in the
+    child's frame) of body states ``[..., B]``: ``[..., J, 4]``, ``[..., J, 3]``. Hinges keep only
+    the part about their axis."""
+    parents = torch.tensor(character.body_parents[1:], device=kin.rot.device)
+    rot, ang = kin.rot, kin.ang
+    joint_rot = quat_normalize(quat_mul(quat_conj(rot[..., parents, :]), rot[..., 1:, :]))
+    joint_vel = quat_rotate_inv(rot[..., 1:, :], ang[..., 1:, :] - ang[..., parents, :])
+    hinge = character.hinge_mask.to(kin.rot.device)
+    if hinge.any():
+        axes = character.hinge_axes[1:].to(rot)
+        along = (joint_rot[..., 1:] * axes).sum(-1, keepdim=True)
+        hinge_rot = quat_normalize(torch.cat((joint_rot[..., :1], along * axes), -1))
+        joint_rot = torch.where(hinge[:, None], hinge_rot, joint_rot)
+        joint_vel = torch.where(hinge[:, None], (joint_vel * axes).sum(-1, keepdim=True) * axes, joint_vel)
+    return joint_rot, joint_vel
+
+
 def clip_on_character(clip: Clip, character: Character) -> tuple[BodyState, Tensor, Tensor, Tensor]:
     """One clip's reference on ``character``: ``(state [F', B], joint_rot, joint_vel, carry [3])``.
 
@@ -116,16 +134,7 @@ def clip_on_character(clip: Clip, character: Character) -> tuple[BodyState, Tens
             )
         else:
             vel, ang = torch.zeros_like(pos), torch.zeros_like(pos)
-    parents = torch.tensor(character.body_parents[1:])
-    joint_rot = quat_normalize(quat_mul(quat_conj(rot[:, parents]), rot[:, 1:]))  # [F, J, 4]
-    joint_vel = quat_rotate_inv(rot[:, 1:], ang[:, 1:] - ang[:, parents])  # [F, J, 3]
-    hinge = character.hinge_mask
-    if hinge.any():
-        axes = character.hinge_axes[1:].double()[hinge]  # [H, 3]
-        jr = joint_rot[:, hinge]
-        along = (jr[..., 1:] * axes).sum(-1, keepdim=True)
-        joint_rot[:, hinge] = quat_normalize(torch.cat((jr[..., :1], along * axes), -1))
-        joint_vel[:, hinge] = (joint_vel[:, hinge] * axes).sum(-1, keepdim=True) * axes
+    joint_rot, joint_vel = joint_targets(character, BodyState(pos, vel, rot, ang))
     state = BodyState(pos.float(), vel.float(), rot.float(), ang.float())
     return state, joint_rot.float(), joint_vel.float(), carry.float()
 

@@ -28,9 +28,9 @@ class Window:
 class Buffer:
     """Frames of finished episodes in a ring of ``capacity`` frames (oldest overwritten first).
 
-    Every frame carries the id of its episode; a window is valid when its first and last frames
-    carry the same id, so sampled windows never cross an episode boundary (episodes are written
-    contiguously and are shorter than the ring).
+    Every frame carries the id of its episode and its index in it; a window is valid when its first
+    and last rows carry the same id and indices ``W - 1`` apart, so sampled windows never cross an
+    episode boundary nor wrap around the ring.
     """
 
     def __init__(self, capacity: int, bodies: int, joints: int, seed: int = 0):
@@ -42,6 +42,7 @@ class Buffer:
         self.target_rot = torch.zeros(capacity, joints, 4)
         self.target_vel = torch.zeros(capacity, joints, 3)
         self.episode = torch.full((capacity,), -1, dtype=torch.long)
+        self.frame = torch.zeros(capacity, dtype=torch.long)  # index of each row within its episode
         self.head = 0  # next frame to write
         self.size = 0  # frames holding data
         self.episodes_added = 0
@@ -57,6 +58,7 @@ class Buffer:
         self.target_rot[rows] = episode.target_rot[-n:]
         self.target_vel[rows] = episode.target_vel[-n:]
         self.episode[rows] = self.episodes_added
+        self.frame[rows] = torch.arange(episode.length - n, episode.length)
         self.episodes_added += 1
         self.frames_added += n
         self.head = (self.head + n) % self.capacity
@@ -67,9 +69,9 @@ class Buffer:
         return bool(self._valid_starts(window).any()) if self.size >= window else False
 
     def _valid_starts(self, window: int) -> Tensor:
-        first = self.episode
-        last = self.episode[(torch.arange(self.capacity) + window - 1) % self.capacity]
-        return (first >= 0) & (first == last)
+        end = (torch.arange(self.capacity) + window - 1) % self.capacity
+        same = (self.episode >= 0) & (self.episode == self.episode[end])
+        return same & (self.frame[end] - self.frame == window - 1)
 
     def sample(self, batch: int, window: int) -> Window:
         """``batch`` windows of ``window`` frames, starts uniform over the valid ones."""
@@ -86,14 +88,14 @@ class Buffer:
         )
 
     def state_dict(self) -> dict:
-        keys = ("sim", "kin", "target_rot", "target_vel", "episode")
+        keys = ("sim", "kin", "target_rot", "target_vel", "episode", "frame")
         out = {k: getattr(self, k) for k in keys}
         out.update(head=self.head, size=self.size, episodes_added=self.episodes_added,
                    frames_added=self.frames_added, gen=self.gen.get_state())
         return out
 
     def load_state_dict(self, state: dict) -> None:
-        for k in ("sim", "kin", "target_rot", "target_vel", "episode"):
+        for k in ("sim", "kin", "target_rot", "target_vel", "episode", "frame"):
             getattr(self, k).copy_(state[k])
         self.head, self.size = int(state["head"]), int(state["size"])
         self.episodes_added, self.frames_added = int(state["episodes_added"]), int(state["frames_added"])

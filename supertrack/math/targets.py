@@ -14,8 +14,6 @@ ALPHA = math.radians(120.0)  # offset scale; METHOD.md §1: 120 degrees, not rad
 
 def mask_hinges(offsets: Tensor, hinge_axes: Tensor, hinge_mask: Tensor) -> Tensor:
     """Project the offsets of hinge joints onto their axis. ``[..., J, 3], [J, 3], [J] -> [..., J, 3]``."""
-    if not bool(hinge_mask.any()):
-        return offsets
     along = (offsets * hinge_axes).sum(-1, keepdim=True) * hinge_axes
     return torch.where(hinge_mask[:, None], along, offsets)
 

@@ -181,9 +181,9 @@ class GymShard:
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
-        self.sim = self._read_state() if self.sim is None else self._merge_state(idx)
+        self.sim = self.read_state() if self.sim is None else self._merge_state(idx)
 
-    def _read_state(self) -> BodyState:
+    def read_state(self) -> BodyState:
         nq, nv = self.layout.nq, self.layout.nv
         qpos = torch.from_numpy(self.state[:, 1 : 1 + nq])
         qvel = torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
@@ -213,14 +213,14 @@ class GymShard:
         offsets = mask_hinges(policy(sim, kin_next), self.character.hinge_axes[1:], self.character.hinge_mask)
         target_rot = pd_targets(offsets.float(), k_rot, cfg.alpha)
         target_vel = k_vel if cfg.target_velocity else torch.zeros_like(k_vel)
-        self._apply_targets(target_rot, target_vel)
+        self.apply_targets(target_rot, target_vel)
         self._record(sim, kin_now, target_rot, target_vel)
-        self._physics()
+        self.physics()
         self.t += 1
-        self.sim = self._read_state()
+        self.sim = self.read_state()
         return self._finish(kin_next)
 
-    def _apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
+    def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
         """Joint spring rest positions <- target rotations; ``qfrc_applied`` <- kd * target velocity."""
         qpos_t, qvel_t = self.kin.joint_coordinates(
             _zero_root(target_rot.shape[0]), target_rot.double(), target_vel.double()
@@ -230,7 +230,7 @@ class GymShard:
             m.qpos_spring[7:] = springs[i, 7:]
         self._control[:, :, :] = (qvel_t.numpy() * self._kd_dof)[:, None, :]
 
-    def _physics(self) -> None:
+    def physics(self) -> None:
         """``substeps`` physics steps of every character, in MuJoCo's thread pool."""
         run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
         self.state[:] = self._out[:, -1]

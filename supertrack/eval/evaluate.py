@@ -1,0 +1,131 @@
+"""The paper's figures for a policy (METHOD.md §5), computed the same way every time.
+
+Every character runs one evaluation episode, deterministically (no noise), from a random
+reference start. A fall (head height off the reference by more than 0.25 m, after 48 frames) ends
+it; there is no 512-frame cap. When a non-cyclic clip ends without a fall the character is put at a
+new random reference frame and the episode's clock runs on; cyclic clips loop.
+
+- ``survival``: S(t), the fraction of episodes alive at t = 5, 10, 30, 60 s (those within
+  ``max_seconds``), with the whole curve for plotting.
+- ``normalized_episode_length``: mean of ``min(frames survived, 512) / 512``, the training
+  curve's measure on 512-frame episodes.
+- ``pos_err_w_m``, ``pos_err_l_m``: mean distance between simulated and kinematic bodies, world and
+  root-local, over every frame before a fall; ``rot_err_rad``: mean joint rotation error.
+Each figure comes with a 95% interval over episodes (normal approximation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import torch
+
+from supertrack.character.character import Character
+from supertrack.character.reference import Reference, joint_targets
+from supertrack.learn.features import local
+from supertrack.math.quat import quat_angle
+from supertrack.math.targets import mask_hinges, pd_targets
+from supertrack.sim.gym import GymConfig, GymShard, Policy
+from supertrack.state import BodyState
+
+SURVIVAL_TIMES_S = (5, 10, 30, 60)
+EPISODE_FRAMES = 512
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 64  # evaluation episodes (characters simulated together)
+    max_seconds: float = 60.0  # length of the survival measurement
+    seed: int = 0
+
+
+def _interval(x: torch.Tensor) -> float:
+    """Half-width of a 95% normal interval of the mean of ``x [N]``."""
+    return float(1.96 * x.float().std() / math.sqrt(x.numel())) if x.numel() > 1 else float("nan")
+
+
+def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg: GymConfig,
+             cfg: EvalConfig, progress=None) -> dict:
+    """Run the evaluation episodes; returns the JSON-ready figures (see the module docstring)."""
+    n = cfg.episodes
+    shard = GymShard(character, reference, replace(gym_cfg, max_frames=0), n, seed=cfg.seed)
+    fps = reference.fps
+    frames = int(round(cfg.max_seconds * fps))
+    alive = torch.ones(n, dtype=torch.bool)
+    age = torch.zeros(n, dtype=torch.long)  # frames survived
+    err_w, err_l, err_r, err_frames = (torch.zeros(n, dtype=torch.float64) for _ in range(4))
+    curve = []
+    head = character.head
+    with torch.no_grad():
+        for f in range(frames):
+            kin_next, k_rot, k_vel = shard.kinematic(1)
+            offsets = mask_hinges(policy(shard.sim, kin_next), character.hinge_axes[1:], character.hinge_mask)
+            shard.apply_targets(pd_targets(offsets.float(), k_rot, gym_cfg.alpha), k_vel)
+            shard.physics()
+            shard.t += 1
+            sim = shard.read_state()
+            shard.sim = sim
+            age += alive.long()
+            fell = ((sim.pos[:, head, 2] - kin_next.pos[:, head, 2]).abs() > gym_cfg.fall_height) & (
+                age >= gym_cfg.min_frames)
+            fell |= ~torch.isfinite(sim.pos).all(-1).all(-1)
+            ok = alive & ~fell
+            _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
+            alive &= ~fell
+            curve.append(float(alive.float().mean()))
+            _restart_finished_clips(shard, reference)
+            if progress is not None and (f + 1) % int(10 * fps) == 0:
+                progress(f"  {(f + 1) / fps:5.0f} s: {int(alive.sum())}/{n} alive")
+            if not alive.any():
+                curve += [0.0] * (frames - f - 1)
+                break
+    lengths = age.clamp(max=EPISODE_FRAMES).float() / EPISODE_FRAMES
+    has = err_frames > 0
+    per_w = err_w[has] / err_frames[has]
+    per_l = err_l[has] / err_frames[has]
+    per_r = err_r[has] / err_frames[has]
+    total = err_frames.sum().clamp_min(1)
+    survival = {f"{t}s": curve[int(t * fps) - 1] for t in SURVIVAL_TIMES_S if int(t * fps) <= len(curve)}
+    return {
+        "episodes": n,
+        "seed": cfg.seed,
+        "max_seconds": cfg.max_seconds,
+        "survival": survival,
+        "normalized_episode_length": round(float(lengths.mean()), 4),
+        "normalized_episode_length_ci95": round(_interval(lengths), 4),
+        "pos_err_w_m": round(float(err_w.sum() / total), 4),
+        "pos_err_w_m_ci95": round(_interval(per_w), 4),
+        "pos_err_l_m": round(float(err_l.sum() / total), 4),
+        "pos_err_l_m_ci95": round(_interval(per_l), 4),
+        "rot_err_rad": round(float(err_r.sum() / total), 4),
+        "rot_err_rad_ci95": round(_interval(per_r), 4),
+        "mean_survival_s": round(float(age.float().mean()) / fps, 2),
+        "survival_curve": [round(c, 4) for c in curve[:: max(1, int(fps) // 10)]],
+        "survival_curve_dt_s": max(1, int(fps) // 10) / fps,
+    }
+
+
+def _accumulate(character: Character, sim: BodyState, kin: BodyState, ok: torch.Tensor, err_w, err_l, err_r,
+                count) -> None:
+    """Add this frame's tracking errors of the characters in ``ok``."""
+    w = (sim.pos - kin.pos).norm(dim=-1).mean(-1)
+    lp_s, lp_k = local(sim).pos, local(kin).pos
+    lo = (lp_s - lp_k).norm(dim=-1).mean(-1)
+    rs, _ = joint_targets(character, sim)
+    rk, _ = joint_targets(character, kin)
+    r = quat_angle(rs, rk).mean(-1)
+    m = ok.double()
+    err_w += m * w.double()
+    err_l += m * lo.double()
+    err_r += m * r.double()
+    count += m
+
+
+def _restart_finished_clips(shard: GymShard, reference: Reference) -> None:
+    """Put characters whose non-cyclic clip ended at a new random reference frame (clock runs on)."""
+    ended = ~reference.cyclic[shard.clip] & (shard.t >= reference.clip_len[shard.clip] - 1)
+    idx = torch.nonzero(ended).flatten()
+    if idx.numel():
+        clip, frame = shard.sample_starts(idx.numel())
+        shard.place(idx, clip, frame)

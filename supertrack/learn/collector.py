@@ -1,0 +1,106 @@
+"""The gym on its own thread, gathering episodes with a copy of the policy while the networks train.
+
+The learner hands over new weights with :meth:`Collector.update_policy`; the gym thread only reads
+its own copy, under a lock, so it never sees half-copied weights. Finished episodes go into a
+queue that the learner drains into the buffer at each iteration.
+"""
+
+from __future__ import annotations
+
+import copy
+import queue
+import threading
+
+import torch
+
+from supertrack.learn.networks import Policy
+from supertrack.sim.gym import Episode, Gym
+from supertrack.state import BodyState
+
+
+class Collector:
+    """Runs ``gym`` with a noisy copy of ``policy`` (``None``: the zero policy) until stopped."""
+
+    def __init__(self, gym: Gym, policy: Policy | None, sigma: float, keep_fraction: float = 1.0,
+                 seed: int = 0, steps_per_pull: int = 4, throttled: bool = False):
+        self.gym = gym
+        self.sigma = sigma
+        self.keep_fraction = keep_fraction
+        self.steps_per_pull = steps_per_pull
+        self.policy = copy.deepcopy(policy).eval() if policy is not None else None
+        self.lock = threading.Lock()
+        self.episodes: queue.Queue[tuple[Episode, bool]] = queue.Queue()  # (episode, kept)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.samples = 0  # 60 Hz steps of one character, all of them
+        self.policy_version = 0
+        self._stop = threading.Event()
+        # With ``throttled``, each gym pull waits for a credit from the learner (``allow``), which
+        # fixes the ratio of gathered samples to training iterations and leaves the CPU to learning.
+        self.throttled = throttled
+        self._credits = threading.Semaphore(0)
+        self._thread = threading.Thread(target=self._run, name="gym", daemon=True)
+        self.error: BaseException | None = None
+
+    def act(self, sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+        """The gym's policy: the current copy's offsets plus exploration noise."""
+        if self.policy is None:
+            return torch.zeros(sim.pos.shape[0], sim.pos.shape[1] - 1, 3)
+        with self.lock:
+            o = self.policy(sim, kin_next)
+        return o + self.sigma * torch.randn(o.shape, generator=self.gen)
+
+    def update_policy(self, policy: Policy, version: int) -> None:
+        """Copy the learner's weights into the gym's policy."""
+        state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        with self.lock:
+            if self.policy is None:
+                self.policy = copy.deepcopy(policy).eval()
+            self.policy.load_state_dict(state)
+            self.policy_version = version
+
+    def allow(self, pulls: int = 1) -> None:
+        """Let a throttled gym take ``pulls`` more pulls of ``steps_per_pull`` steps."""
+        for _ in range(pulls):
+            self._credits.release()
+
+    def unthrottle(self) -> None:
+        self.throttled = False
+        self._credits.release()
+
+    def start(self) -> Collector:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._credits.release()
+        self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        try:
+            with torch.no_grad():
+                while not self._stop.is_set():
+                    if self.throttled:
+                        self._credits.acquire()
+                        if self._stop.is_set():
+                            break
+                    for ep in self.gym.step(self.act, steps=self.steps_per_pull):
+                        self.episodes.put((ep, self._keep()))
+                    self.samples += self.steps_per_pull * self.gym.num_characters
+        except BaseException as e:  # surfaced to the learner by drain()
+            self.error = e
+
+    def _keep(self) -> bool:
+        return self.keep_fraction >= 1.0 or float(torch.rand((), generator=self.gen)) < self.keep_fraction
+
+    def drain(self) -> list[tuple[Episode, bool]]:
+        """Every episode finished since the last call, with whether it is kept for the buffer
+        (raises if the gym thread died)."""
+        if self.error is not None:
+            raise RuntimeError(f"the gym thread stopped: {self.error!r}") from self.error
+        out = []
+        while True:
+            try:
+                out.append(self.episodes.get_nowait())
+            except queue.Empty:
+                return out

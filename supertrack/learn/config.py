@@ -1,0 +1,104 @@
+"""Training configuration: typed dataclasses, two presets, saved as ``config.yaml`` in each run."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from supertrack.learn.networks import NetConfig
+from supertrack.sim.gym import GymConfig
+
+
+@dataclass
+class WorldModelConfig:
+    """World model training (Algorithm 1)."""
+
+    net: NetConfig = field(default_factory=NetConfig)
+    batch: int = 256  # windows per step
+    window: int = 8  # frames per window
+    lr: float = 1e-3  # RAdam learning rate
+
+
+@dataclass
+class PolicyConfig:
+    """Policy training (Algorithm 2)."""
+
+    net: NetConfig = field(default_factory=NetConfig)
+    batch: int = 128  # windows per step
+    window: int = 32  # frames per window
+    lr: float = 1e-4  # RAdam learning rate
+    sigma: float = 0.1  # offset noise, in training and in the gym
+    grad_clip: float = 1.0  # gradient norm clip (0: off)
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; ``preset`` names where the defaults came from."""
+
+    preset: str = "cpu"
+    data: list[str] = field(default_factory=lambda: ["deepmimic:walk"])
+    character: str = "auto"
+    gym: GymConfig = field(default_factory=GymConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    buffer_frames: int = 150_000  # cyclic buffer capacity
+    min_buffer_frames: int = 2_000  # gather this much before the first update
+    policy_lag: int = 1  # the gym's policy is refreshed every N updates (so at most N updates old)
+    keep_fraction: float = 1.0  # fraction of gathered episodes kept in the buffer (§5.1.5)
+    learner_threads: int = 1  # torch threads for the networks
+    bf16: bool = False  # bfloat16 autocast for the networks on CPU
+    compile: bool = True  # torch.compile the one-frame world-model and policy steps (~1 min to compile)
+    gym_steps_per_iteration: int = 4  # control steps the gym takes per training iteration (0: free-running)
+    seed: int = 0
+    log_every_s: float = 10.0
+    checkpoint_every_s: float = 60.0
+    max_bad_steps: int = 20  # consecutive non-finite losses before the run stops
+
+
+def preset(name: str) -> TrainConfig:
+    """``cpu``: sizes for a 2-core machine; ``paper``: Table 1 exactly."""
+    if name == "cpu":
+        # One core for the gym (1 shard of 64 characters), one for the networks; 3 x 256 networks
+        # and small batches keep an iteration near 0.3 s, so 30 minutes give several thousand.
+        return TrainConfig(
+            preset="cpu",
+            gym=GymConfig(characters=64, threads=1),
+            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3),
+            policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4),
+        )
+    if name == "paper":
+        return TrainConfig(
+            preset="paper",
+            gym=GymConfig(characters=256, threads=1),
+            world_model=WorldModelConfig(NetConfig(5, 1024), batch=2048, window=8, lr=1e-3),
+            policy=PolicyConfig(NetConfig(5, 1024), batch=1024, window=32, lr=1e-4),
+            learner_threads=1,
+        )
+    raise ValueError(f"unknown preset {name!r}; known: ['cpu', 'paper']")
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> TrainConfig:
+    """Inverse of :func:`to_dict` (unknown keys are an error)."""
+    wm, pol, gym = d["world_model"], d["policy"], d["gym"]
+    rest = {k: v for k, v in d.items() if k not in ("world_model", "policy", "gym")}
+    return TrainConfig(
+        gym=GymConfig(**gym),
+        world_model=WorldModelConfig(**{**wm, "net": NetConfig(**wm["net"])}),
+        policy=PolicyConfig(**{**pol, "net": NetConfig(**pol["net"])}),
+        **rest,
+    )
+
+
+def save_yaml(cfg: TrainConfig, path: Path) -> None:
+    path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def load_yaml(path: Path) -> TrainConfig:
+    return from_dict(yaml.safe_load(path.read_text()))

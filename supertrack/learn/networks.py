@@ -1,0 +1,92 @@
+"""The world model W and the policy Pi (paper §3.4, §3.5), and the integrator of eq. (8)-(12)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from supertrack.learn.features import FeatureStats, Normalizer, local, target_features
+from supertrack.math.quat import quat_exp, quat_mul, quat_normalize, quat_rotate
+from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
+from supertrack.state import BodyState
+
+
+@dataclass
+class NetConfig:
+    """An MLP: ``layers`` hidden layers of ``units`` ELU units."""
+
+    layers: int = 3
+    units: int = 256
+
+
+def mlp(inputs: int, outputs: int, cfg: NetConfig) -> nn.Sequential:
+    dims = [inputs] + [cfg.units] * cfg.layers
+    mods: list[nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:], strict=True):
+        mods += [nn.Linear(a, b), nn.ELU()]
+    mods.append(nn.Linear(dims[-1], outputs))
+    return nn.Sequential(*mods)
+
+
+def integrate(x: BodyState, acc: Tensor, ang_acc: Tensor, dt: float) -> BodyState:
+    """Semi-implicit Euler, eq. (8)-(12): velocities first, then positions and rotations.
+
+    ``acc``, ``ang_acc``: world-frame ``[..., B, 3]``.
+    """
+    vel = x.vel + dt * acc
+    ang = x.ang + dt * ang_acc
+    pos = x.pos + dt * vel
+    rot = quat_normalize(quat_mul(quat_exp(0.5 * dt * ang), x.rot))
+    return BodyState(pos, vel, rot, ang)
+
+
+class WorldModel(nn.Module):
+    """Predicts per-body accelerations in the root frame from ``[Local(P), T]``."""
+
+    def __init__(self, bodies: int, joints: int, cfg: NetConfig, stats: FeatureStats):
+        super().__init__()
+        self.bodies = bodies
+        self.state_norm = stats.state
+        self.target_norm = stats.target
+        self.accel_norm = stats.accel
+        self.net = mlp(16 * bodies + 3 + 9 * joints, 6 * bodies, cfg)
+
+    def forward(self, x: BodyState, target_rot: Tensor, target_vel: Tensor) -> tuple[Tensor, Tensor]:
+        """World-frame accelerations ``(acc, ang_acc)``, each ``[..., B, 3]``."""
+        inp = torch.cat((self.state_norm(local(x).flat()),
+                         self.target_norm(target_features(target_rot, target_vel))), dim=-1)
+        out = self.accel_norm.inverse(self.net(inp))  # [..., 6 B], root frame
+        lead = out.shape[:-1]
+        out = out.reshape(*lead, 2, self.bodies, 3)
+        root_rot = x.rot[..., :1, :].expand(*lead, self.bodies, 4)
+        return quat_rotate(root_rot, out[..., 0, :, :]), quat_rotate(root_rot, out[..., 1, :, :])
+
+    def step(self, x: BodyState, target_rot: Tensor, target_vel: Tensor, dt: float) -> BodyState:
+        """The next state: predict accelerations and integrate."""
+        acc, ang_acc = self(x, target_rot, target_vel)
+        return integrate(x, acc, ang_acc, dt)
+
+
+class Policy(nn.Module):
+    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]``; hinge offsets on their axis."""
+
+    def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
+                 hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA):
+        super().__init__()
+        self.joints = joints
+        self.alpha = alpha
+        self.state_norm = state_norm
+        self.register_buffer("hinge_axes", hinge_axes.clone().float())
+        self.register_buffer("hinge_mask", hinge_mask.clone())
+        self.net = mlp(2 * (16 * bodies + 3), 3 * joints, cfg)
+
+    def forward(self, sim: BodyState, kin_next: BodyState) -> Tensor:
+        inp = torch.cat((self.state_norm(local(sim).flat()), self.state_norm(local(kin_next).flat())), dim=-1)
+        o = self.net(inp).reshape(*inp.shape[:-1], self.joints, 3)
+        return mask_hinges(o, self.hinge_axes, self.hinge_mask)
+
+    def targets(self, offsets: Tensor, kin_rot: Tensor) -> Tensor:
+        """PD target rotations ``exp(alpha/2 o) (x) k``."""
+        return pd_targets(offsets, kin_rot, self.alpha)

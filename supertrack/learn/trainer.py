@@ -1,0 +1,277 @@
+"""The training loop (§3.6): collect -> buffer -> world-model step -> policy step -> log -> checkpoint.
+
+A run folder holds ``config.yaml``, ``character.xml``, ``metrics.jsonl``, TensorBoard logs under
+``tb/`` and ``checkpoint.pt`` (written atomically; the buffer is not saved, it refills on resume).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from supertrack.character.character import Character
+from supertrack.character.reference import Reference, joint_targets
+from supertrack.errors import SupertrackError
+from supertrack.learn import checkpoint
+from supertrack.learn.buffer import Buffer
+from supertrack.learn.collector import Collector
+from supertrack.learn.config import TrainConfig, save_yaml, to_dict
+from supertrack.learn.features import FeatureStats, Normalizer, fit_stats
+from supertrack.learn.losses import LossWeights, policy_frame, policy_loss, world_model_frame, world_model_loss
+from supertrack.learn.networks import Policy, WorldModel
+from supertrack.sim.gym import Gym
+
+
+@dataclass
+class Models:
+    """The two networks of a run (normalisers inside them)."""
+
+    world_model: WorldModel
+    policy: Policy
+
+
+def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) -> Models:
+    b, j = character.num_bodies, character.num_joints
+    wm = WorldModel(b, j, cfg.world_model.net, stats)
+    pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha)
+    return Models(wm, pol)
+
+
+def empty_stats(character: Character) -> FeatureStats:
+    b, j = character.num_bodies, character.num_joints
+    return FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer.empty(6 * b))
+
+
+class Trainer:
+    """Owns the loop; the gym runs on a :class:`Collector` thread beside it."""
+
+    def __init__(self, cfg: TrainConfig, character: Character, reference: Reference, out: Path,
+                 resume: bool = False, progress=print):
+        self.cfg = cfg
+        self.character = character
+        self.out = Path(out)
+        self.progress = progress
+        torch.manual_seed(cfg.seed)
+        torch.set_num_threads(max(1, cfg.learner_threads))
+        self.dt = 1.0 / reference.fps
+        ckpt_path = self.out / checkpoint.CHECKPOINT
+        self.state = checkpoint.load(ckpt_path) if resume and ckpt_path.exists() else None
+        if resume and self.state is None:
+            raise SupertrackError(f"--resume: no checkpoint in {self.out}")
+        stats = empty_stats(character) if self.state else fit_stats(reference, character)
+        self.models = build_models(cfg, character, stats)
+        self.wm_opt = torch.optim.RAdam(self.models.world_model.net.parameters(), lr=cfg.world_model.lr)
+        self.pol_opt = torch.optim.RAdam(self.models.policy.net.parameters(), lr=cfg.policy.lr)
+        self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
+        # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead.
+        self.wm_frame = torch.compile(world_model_frame, dynamic=False) if cfg.compile else world_model_frame
+        self.pol_frame = torch.compile(policy_frame, dynamic=False) if cfg.compile else policy_frame
+        self.iteration, self.samples_before, self.seconds_before = 0, 0, 0.0
+        self.bad_steps = 0
+        if self.state:
+            self._restore(self.state)
+        self.buffer = Buffer(cfg.buffer_frames, character.num_bodies, character.num_joints, seed=cfg.seed)
+        self.gym = Gym(character, reference, cfg.gym)
+        self.collector = Collector(self.gym, self.models.policy if self.iteration else None, cfg.policy.sigma,
+                                   cfg.keep_fraction, seed=cfg.seed + 1,
+                                   steps_per_pull=max(1, cfg.gym_steps_per_iteration))
+        self.recent_lengths: deque[int] = deque(maxlen=200)
+        self.out.mkdir(parents=True, exist_ok=True)
+        save_yaml(cfg, self.out / "config.yaml")
+        (self.out / "character.xml").write_text(character.mjcf)
+        self.writer = _tensorboard(self.out / "tb")
+        self.metrics = open(self.out / "metrics.jsonl", "a")
+
+    # -- state --------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "config": to_dict(self.cfg),
+            "character": self.character.name,
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "seconds": self.seconds,
+            "world_model": self.models.world_model.state_dict(),
+            "policy": self.models.policy.state_dict(),
+            "wm_opt": self.wm_opt.state_dict(),
+            "pol_opt": self.pol_opt.state_dict(),
+            "wm_weights": self.wm_weights.__dict__,
+            "pol_weights": self.pol_weights.__dict__,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def _restore(self, st: dict) -> None:
+        self.models.world_model.load_state_dict(st["world_model"])
+        self.models.policy.load_state_dict(st["policy"])
+        self.wm_opt.load_state_dict(st["wm_opt"])
+        self.pol_opt.load_state_dict(st["pol_opt"])
+        self.wm_weights = LossWeights(**st["wm_weights"])
+        self.pol_weights = LossWeights(**st["pol_weights"])
+        self.iteration = int(st["iteration"])
+        self.samples_before = int(st["samples"])
+        self.seconds_before = float(st["seconds"])
+        torch.set_rng_state(st["torch_rng"])
+
+    @property
+    def samples(self) -> int:
+        return self.samples_before + self.collector.samples if hasattr(self, "collector") else self.samples_before
+
+    @property
+    def seconds(self) -> float:
+        return self.seconds_before + (time.time() - self._t0 if hasattr(self, "_t0") else 0.0)
+
+    def save(self) -> None:
+        """Write the checkpoint, unless a network holds a non-finite number."""
+        if not (checkpoint.all_finite(self.models.world_model) and checkpoint.all_finite(self.models.policy)):
+            self.progress("not writing a checkpoint: the networks hold non-finite values")
+            return
+        checkpoint.save_atomic(self.state_dict(), self.out / checkpoint.CHECKPOINT)
+
+    # -- steps --------------------------------------------------------------------------------
+    def _autocast(self):
+        if self.cfg.bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _apply(self, opt, params, weights: LossWeights, terms: dict, clip: float) -> bool:
+        """One optimiser step on the weighted terms; False (and no step) if the loss is not finite."""
+        if not weights.calibrated:
+            weights.calibrate(terms)
+        total = weights.total(terms)
+        if not torch.isfinite(total):
+            opt.zero_grad(set_to_none=True)
+            return False
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        if clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+        return True
+
+    def world_model_step(self) -> dict[str, float]:
+        c = self.cfg.world_model
+        win = self.buffer.sample(c.batch, c.window)
+        with self._autocast():
+            terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
+        ok = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
+        return self._record_terms("world_model", terms, ok)
+
+    def policy_step(self) -> dict[str, float]:
+        c = self.cfg.policy
+        wm = self.models.world_model
+        win = self.buffer.sample(c.batch, c.window)
+        wm.requires_grad_(False)
+        try:
+            with self._autocast():
+                terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
+                                    lambda kin: joint_targets(self.character, kin), self.pol_frame)
+            ok = self._apply(self.pol_opt, self.models.policy.net.parameters(), self.pol_weights, terms,
+                             c.grad_clip)
+        finally:
+            wm.requires_grad_(True)
+        return self._record_terms("policy", terms, ok)
+
+    def _record_terms(self, prefix: str, terms: dict, ok: bool) -> dict[str, float]:
+        out = {f"{prefix}/{k}": float(v.detach()) for k, v in terms.items()}
+        if not ok:
+            self.bad_steps += 1
+            self.progress(f"iteration {self.iteration}: non-finite {prefix} loss, update skipped "
+                          f"({self.bad_steps} in a row)")
+            if self.bad_steps >= self.cfg.max_bad_steps:
+                raise SupertrackError(f"{self.bad_steps} non-finite losses in a row: stopping; the last good "
+                                      f"checkpoint is in {self.out}")
+        else:
+            self.bad_steps = 0
+        return out
+
+    def collect(self) -> None:
+        """Pull the gym's finished episodes into the buffer."""
+        for ep, keep in self.collector.drain():
+            self.recent_lengths.append(ep.length - 1)
+            if keep and bool(torch.isfinite(ep.sim.pos).all()):  # a diverged episode teaches nothing
+                self.buffer.add(ep)
+
+    @property
+    def normalized_episode_length(self) -> float:
+        if not self.recent_lengths:
+            return float("nan")
+        return sum(self.recent_lengths) / len(self.recent_lengths) / (self.cfg.gym.max_frames or 512)
+
+    # -- loop ---------------------------------------------------------------------------------
+    def run(self, minutes: float | None = None, iterations: int | None = None) -> dict:
+        """Train until the time or iteration budget (of this call) is spent, or Ctrl-C."""
+        cfg = self.cfg
+        self._t0 = time.time()
+        deadline = self._t0 + 60.0 * minutes if minutes else math.inf
+        stop_at = self.iteration + iterations if iterations else None
+        self.collector.start()
+        last_log = last_ckpt = time.time()
+        it0, logged = self.iteration, {}
+        try:
+            self.progress(f"gathering {cfg.min_buffer_frames} frames before the first update...")
+            while self.buffer.size < cfg.min_buffer_frames or not self.buffer.can_sample(cfg.policy.window):
+                self.collect()
+                time.sleep(0.05)
+                if time.time() > deadline:
+                    break
+            self.collector.throttled = cfg.gym_steps_per_iteration > 0
+            while time.time() < deadline and (stop_at is None or self.iteration < stop_at):
+                self.collector.allow()
+                self.collect()
+                logged = {**self.world_model_step(), **self.policy_step()}
+                self.iteration += 1
+                if self.iteration % max(1, cfg.policy_lag) == 0:
+                    self.collector.update_policy(self.models.policy, self.iteration)
+                now = time.time()
+                if now - last_log >= cfg.log_every_s:
+                    self._log(logged, it0, deadline, stop_at)
+                    last_log = now
+                if now - last_ckpt >= cfg.checkpoint_every_s:
+                    self.save()
+                    last_ckpt = now
+        except KeyboardInterrupt:
+            self.progress("interrupted: saving the checkpoint")
+        finally:
+            self.collector.stop()
+            self.gym.close()
+            if logged:
+                self._log(logged, it0, deadline, stop_at)
+            self.save()
+            self.metrics.close()
+            if self.writer is not None:
+                self.writer.close()
+        return {"iterations": self.iteration, "samples": self.samples,
+                "normalized_episode_length": self.normalized_episode_length, **logged}
+
+    def _log(self, terms: dict, it0: int, deadline: float, stop_at: int | None) -> None:
+        elapsed = time.time() - self._t0
+        its = (self.iteration - it0) / max(elapsed, 1e-9)
+        remain = deadline - time.time() if deadline < math.inf else (stop_at - self.iteration) / max(its, 1e-9)
+        row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
+               "normalized_episode_length": self.normalized_episode_length, "iterations_per_s": its,
+               "buffer_frames": self.buffer.size, **terms}
+        self.metrics.write(json.dumps(row) + "\n")
+        self.metrics.flush()
+        if self.writer is not None:
+            for k, v in row.items():
+                if k != "iteration" and isinstance(v, float | int) and math.isfinite(v):
+                    self.writer.add_scalar(k, v, self.iteration)
+        wm = " ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in terms.items() if k.startswith("world_model/"))
+        pol = " ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in terms.items() if k.startswith("policy/"))
+        nel = self.normalized_episode_length
+        self.progress(f"it {self.iteration:6d} | samples {self.samples:9,d} | ep.len {nel:.3f}"
+                      f" | {its:.2f} it/s | ETA {max(remain, 0) / 60:.1f} min | wm {wm} | pol {pol}")
+
+
+def _tensorboard(path: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is a dependency; tolerate its absence in odd installs
+        return None
+    return SummaryWriter(str(path))

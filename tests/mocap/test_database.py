@@ -1,0 +1,132 @@
+"""Tests of loading motion files into a 60 Hz Z-up database (tiny BVH files, and the real data)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import SHARED_DATA
+
+from supertrack.errors import SupertrackError
+from supertrack.math.quat import quat_angle, quat_from_axis_angle
+from supertrack.mocap.database import Database, clip_summary, load_database
+from supertrack.mocap.skeleton import forward_kinematics
+
+D = torch.float64
+LAFAN_WALK = SHARED_DATA / "lafan1" / "walk4_subject1.bvh"
+CMU_131 = SHARED_DATA / "cmu" / "131_01.bvh"
+needs_data = pytest.mark.skipif(not SHARED_DATA.exists(), reason="needs the shared motion data")
+
+
+def quiet(_: str) -> None:
+    """A progress callback that prints nothing."""
+
+
+def tiny_bvh(path: Path, spine_cm: float = 50.0, frames: int = 5) -> Path:
+    """A Y-up BVH in cm at 30 Hz: Hips -> Spine -> Head (170 cm tall); the root walks 3 cm a frame
+    along +Z and the spine turns 10 degrees a frame about Y."""
+    lines = [
+        "HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 90 0",
+        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation",
+        "  JOINT Spine", "  {", f"    OFFSET 0 {spine_cm:g} 0", "    CHANNELS 3 Zrotation Xrotation Yrotation",
+        "    JOINT Head", "    {", "      OFFSET 0 60 0", "      End Site", "      {", "        OFFSET 0 60 0",
+        "      }", "    }", "  }", "}",
+        "MOTION", f"Frames: {frames}", f"Frame Time: {1 / 30:.15f}",
+    ]
+    lines += [f"0 90 {3 * k} 0 0 0 0 0 {10 * k}" for k in range(frames)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def standing_extent(db: Database) -> torch.Tensor:
+    """``[3]`` extent along x, y, z of the joints in the first frame of the first clip (m)."""
+    c = db.clips[0]
+    pos, _ = forward_kinematics(c.skeleton, c.root_pos[:1], c.rot_l[:1])
+    return pos[0].max(0).values - pos[0].min(0).values
+
+
+@pytest.fixture
+def deepmimic_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Point the DeepMimic loader at the shared data (never the network)."""
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
+
+
+def test_tiny_bvh_becomes_60hz_z_up_metres(tmp_path: Path):
+    """A 5-frame 30 Hz Y-up cm BVH loads as 9 frames at 60 Hz, Z-up, in metres, worked out by hand."""
+    db = load_database(str(tiny_bvh(tmp_path / "a.bvh")), progress=quiet)
+    assert db.kind == "bvh" and db.character_file is None and len(db.clips) == 1
+    c = db.clips[0]
+    assert c.fps == 60.0 and c.num_frames == 9 and c.units == "cm" and not c.cyclic
+    assert math.isclose(c.source_fps, 30.0, rel_tol=1e-6)
+    assert torch.allclose(c.skeleton.offsets, torch.tensor([[0, 0, 0], [0, 0, 0.5], [0, 0, 0.6]], dtype=D))
+    # (x, y, z) Y-up -> (x, -z, y): the root at (0, 90, 3k) cm is at (0, -0.03k, 0.9) m; 60 Hz halves k.
+    expected_root = torch.stack((torch.zeros(9, dtype=D), -0.015 * torch.arange(9, dtype=D),
+                                 torch.full((9,), 0.9, dtype=D)), -1)
+    assert torch.allclose(c.root_pos, expected_root, atol=1e-9)
+    # 10 degrees a 30 Hz frame about Y-up's up axis is 5 degrees a 60 Hz frame about Z.
+    expected = quat_from_axis_angle(torch.tensor([0.0, 0.0, 1.0], dtype=D).expand(9, 3),
+                                    torch.deg2rad(5.0 * torch.arange(9, dtype=D)))
+    assert float(quat_angle(c.rot_l[:, 1], expected).max()) < 1e-9
+    summary = clip_summary(c)
+    assert summary["frames_60hz"] == 9 and summary["joints"] == 3 and math.isclose(summary["height_m"], 1.1)
+
+
+def test_one_skeleton_in_two_files_makes_one_database(tmp_path: Path):
+    """Two files on the same skeleton load together, tagged by kind, name and folder, weighted by duration."""
+    tiny_bvh(tmp_path / "walks" / "a.bvh", frames=5)
+    tiny_bvh(tmp_path / "walks" / "b.bvh", frames=9)
+    db = load_database(str(tmp_path / "walks"), progress=quiet)
+    assert [c.name for c in db.clips] == ["a", "b"]
+    assert db.tags[0] == {"bvh", "a", "walks"}
+    assert db.weights == pytest.approx([4 / 30, 8 / 30])
+    assert db.num_frames == 9 + 17
+    assert [c.name for c in db.select("b").clips] == ["b"]
+    with pytest.raises(SupertrackError, match="known tags"):
+        db.select("run")
+
+
+def test_two_skeletons_in_one_database_raise(tmp_path: Path):
+    """Files whose skeletons differ (here one bone 10 cm shorter) cannot share a database."""
+    a = tiny_bvh(tmp_path / "a.bvh")
+    b = tiny_bvh(tmp_path / "b.bvh", spine_cm=40.0)
+    with pytest.raises(SupertrackError, match="skeleton differs"):
+        load_database([str(a), str(b)], progress=quiet)
+
+
+@needs_data
+def test_deepmimic_walk_is_60hz_cyclic_z_up(deepmimic_env: None):
+    """deepmimic:walk is one cyclic 60 Hz clip on the 15-joint humanoid, standing 1.2-1.8 m along z."""
+    db = load_database("deepmimic:walk", progress=quiet)
+    assert db.kind == "deepmimic" and db.character_file is not None and db.character_file.exists()
+    c = db.clips[0]
+    assert len(db.clips) == 1 and c.fps == 60.0 and c.cyclic and c.skeleton.num_joints == 15
+    ext = standing_extent(db)
+    assert 1.2 <= float(ext[2]) <= 1.8 and float(ext[2]) > float(ext[:2].max())
+    pos, _ = forward_kinematics(c.skeleton, c.root_pos[:1], c.rot_l[:1])
+    assert float(pos[0, c.skeleton.index("neck"), 2]) > float(pos[0, 0, 2]) > float(pos[0, :, 2].min())
+    # make_seamless closed the loop: the last frame's rotations are the first's.
+    assert float(quat_angle(c.rot_l[-1], c.rot_l[0]).max()) < 1e-5
+
+
+@needs_data
+@pytest.mark.parametrize("path", [LAFAN_WALK, CMU_131], ids=["lafan1", "cmu"])
+def test_bvh_files_are_60hz_z_up(path: Path):
+    """LaFAN1 walk4 and CMU 131_01 load at 60 Hz, Z-up, 1.2-2.0 m tall along z, feet near the floor."""
+    db = load_database(str(path), progress=quiet)
+    c = db.clips[0]
+    assert c.fps == 60.0 and not c.cyclic
+    assert math.isclose(c.duration * 60.0, c.num_frames - 1)
+    ext = standing_extent(db)
+    assert 1.2 <= float(ext[2]) <= 2.0 and float(ext[2]) > float(ext[:2].max())
+    pos, _ = forward_kinematics(c.skeleton, c.root_pos[:1], c.rot_l[:1])
+    assert -0.05 < float(pos[0, :, 2].min()) < 0.15  # the lowest joint (a toe or ankle) near z = 0
+
+
+@needs_data
+def test_mixing_lafan1_and_cmu_raises():
+    """LaFAN1 and CMU skeletons differ, so one database cannot hold both."""
+    with pytest.raises(SupertrackError, match="skeleton differs"):
+        load_database([str(LAFAN_WALK), str(CMU_131)], progress=quiet)

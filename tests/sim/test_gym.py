@@ -1,0 +1,242 @@
+"""Tests of the gym: episode lengths and ends, recordings, resets clear of the floor, determinism."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from conftest import synthetic_clip
+
+from supertrack.character.character import Character
+from supertrack.character.from_skeleton import build_from_skeleton
+from supertrack.character.reference import Reference, build_reference
+from supertrack.math.targets import ALPHA, pd_targets
+from supertrack.sim.gym import Episode, Gym, GymConfig, zero_policy
+from supertrack.state import BodyState
+
+N = 8  # characters
+THREADS = 2
+
+
+@pytest.fixture(scope="module")
+def character() -> Character:
+    """The synthetic character."""
+    clip = synthetic_clip()
+    return build_from_skeleton(clip.skeleton, "syn", [clip])
+
+
+@pytest.fixture(scope="module")
+def cyclic_ref(character: Character) -> Reference:
+    """One cycle of the synthetic walk (61 frames, cyclic): episodes never end at a clip's end."""
+    return build_reference([synthetic_clip(frames=61, cyclic=True)], character)
+
+
+@pytest.fixture(scope="module")
+def once_ref(character: Character) -> Reference:
+    """The 120-frame synthetic walk, not cyclic: episodes end at its last frame."""
+    return build_reference([synthetic_clip(frames=120)], character)
+
+
+def make_gym(character: Character, ref: Reference, **cfg) -> Gym:
+    """A gym of 8 characters in 2 threads with config overrides (the caller closes it)."""
+    return Gym(character, ref, GymConfig(characters=N, threads=THREADS, **cfg))
+
+
+def run(gym: Gym, steps: int, policy=zero_policy) -> list[tuple[int, list[Episode]]]:
+    """``(step number, episodes)`` for each step that finished episodes (steps counted from 1)."""
+    out = []
+    for k in range(1, steps + 1):
+        eps = gym.step(policy)
+        if eps:
+            out.append((k, eps))
+    return out
+
+
+def place_all(gym: Gym, frame: int, clip: int = 0) -> None:
+    """Put every character of every shard at ``(clip, frame)``."""
+    for shard in gym.shards:
+        n = len(shard.models)
+        shard.place(torch.arange(n), torch.full((n,), clip), torch.full((n,), frame))
+
+
+def lowest_point(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    """Lowest z over the character's geoms, from box corners and capsule ends (independent of the gym's code)."""
+    low = np.inf
+    for g in np.nonzero(model.geom_bodyid > 0)[0]:
+        mat, size, pos = data.geom_xmat[g].reshape(3, 3), model.geom_size[g], data.geom_xpos[g]
+        kind = model.geom_type[g]
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+            z = (pos + (signs * size) @ mat.T)[:, 2].min()
+        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            z = (pos + np.array([[0, 0, -size[1]], [0, 0, size[1]]]) @ mat.T)[:, 2].min() - size[0]
+        else:
+            z = pos[2] - size[0]
+        low = min(low, float(z))
+    return low
+
+
+def test_characters_are_split_over_threads(character: Character, cyclic_ref: Reference):
+    """Eight characters in three threads make shards of 3, 3 and 2; one thread needs no pool."""
+    gym = Gym(character, cyclic_ref, GymConfig(characters=8, threads=3))
+    assert [len(s.models) for s in gym.shards] == [3, 3, 2] and gym.num_characters == 8
+    gym.close()
+    single = Gym(character, cyclic_ref, GymConfig(characters=2, threads=1))
+    assert len(single.shards) == 1 and single.executor is None
+    assert len(single.step(steps=3)) == 0
+
+
+def test_capped_episodes_have_max_frames_plus_one_recorded_frames(character: Character, cyclic_ref: Reference):
+    """With max_frames = 20 (falls unchecked before 48), every episode ends at step 20 holding 21 frames:
+    S_0..S_20 with the K and T of each step, the final frame closing it."""
+    gym = make_gym(character, cyclic_ref, max_frames=20)
+    done = run(gym, 40)
+    gym.close()
+    assert [k for k, _ in done] == [20, 40]
+    for _, eps in done:
+        assert len(eps) == N
+        for ep in eps:
+            assert ep.length == 21 and not ep.fell and ep.clip == 0
+            assert ep.sim.pos.shape == (21, 19, 3) and ep.sim.rot.shape == (21, 19, 4)
+            assert ep.kin.vel.shape == (21, 19, 3) and ep.kin.ang.shape == (21, 19, 3)
+            assert ep.target_rot.shape == (21, 18, 4) and ep.target_vel.shape == (21, 18, 3)
+            assert torch.equal(ep.target_rot[-1], ep.target_rot[-2])  # the last targets are never applied
+            assert torch.isfinite(ep.sim.flat()).all()
+
+
+def test_falls_end_episodes_only_after_min_frames(character: Character, cyclic_ref: Reference):
+    """With a fall threshold every state exceeds (-1 m) and min_frames = 5, every episode is a 6-frame fall."""
+    gym = make_gym(character, cyclic_ref, max_frames=20, min_frames=5, fall_height=-1.0)
+    done = run(gym, 10)
+    gym.close()
+    assert [k for k, _ in done] == [5, 10]
+    assert all(ep.length == 6 and ep.fell for _, eps in done for ep in eps)
+
+
+def test_episode_ends_at_end_of_non_cyclic_clip(character: Character, once_ref: Reference):
+    """Started at frame 110 of a 120-frame clip, an episode ends at frame 119: 10 frames, whose K are
+    reference frames 110..119 and whose zero-offset targets are the next frames' joint rotations."""
+    gym = make_gym(character, once_ref)
+    place_all(gym, 110)
+    done = run(gym, 9)
+    gym.close()
+    assert [k for k, _ in done] == [9] and len(done[0][1]) == N
+    for ep in done[0][1]:
+        assert ep.length == 10 and not ep.fell
+        assert torch.allclose(ep.kin.pos, once_ref.state.pos[110:120])
+        assert torch.allclose(ep.kin.rot, once_ref.state.rot[110:120])
+        assert torch.allclose(ep.target_rot[:-1], once_ref.joint_rot[111:120], atol=1e-6)
+        assert torch.allclose(ep.target_vel[:-1], once_ref.joint_vel[111:120])
+        # S_0 is the (lifted) reference pose of frame 110.
+        assert torch.allclose(ep.sim.rot[0].abs(), once_ref.state.rot[110].abs(), atol=1e-5)
+        lift = float(gym.shards[0].lift[110])
+        assert torch.allclose(ep.sim.pos[0] - torch.tensor([0.0, 0.0, lift]), once_ref.state.pos[110], atol=1e-5)
+
+
+def test_policy_sees_state_and_next_reference_and_offsets_shape_targets(character: Character, once_ref: Reference):
+    """The policy gets S_t and K_{t+1}; a constant offset o gives targets exp(alpha/2 o) (x) k_{t+1}."""
+    seen: list[BodyState] = []
+
+    def policy(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+        seen.append(kin_next)
+        return torch.full((sim.pos.shape[0], sim.pos.shape[1] - 1, 3), 0.1)
+
+    gym = make_gym(character, once_ref)
+    place_all(gym, 50)
+    sim0 = [s.sim.pos.clone() for s in gym.shards]
+    gym.step(policy)
+    gym.close()
+    assert len(seen) == THREADS  # one call per shard
+    for kin_next in seen:
+        assert torch.allclose(kin_next.pos, once_ref.state.pos[51].expand_as(kin_next.pos))
+    rec = gym.shards[0].slots
+    expected = pd_targets(torch.full((18, 3), 0.1), once_ref.joint_rot[51], ALPHA)
+    assert torch.allclose(rec.target_rot[0, 0], expected, atol=1e-6)
+    assert torch.allclose(rec.sim[:, 0, :, :3], sim0[0])
+
+
+def test_zero_policy_gives_zero_offsets():
+    """zero_policy returns zeros of shape [N, B - 1, 3]."""
+    sim = BodyState(torch.ones(4, 7, 3), torch.ones(4, 7, 3), torch.ones(4, 7, 4), torch.ones(4, 7, 3))
+    out = zero_policy(sim, sim)
+    assert out.shape == (4, 6, 3) and not out.any()
+
+
+def test_target_velocity_off_gives_zero_target_velocities(character: Character, once_ref: Reference):
+    """With target_velocity False the recorded target velocities are zero."""
+    gym = make_gym(character, once_ref, target_velocity=False)
+    place_all(gym, 110)
+    eps = [ep for _, e in run(gym, 9) for ep in e]
+    gym.close()
+    assert eps and all(not ep.target_vel.any() for ep in eps)
+
+
+def test_reset_lifts_lowest_geom_to_the_floor(character: Character, cyclic_ref: Reference):
+    """After a reset no geom is below z = 0, and where the pose needed lifting the lowest one touches z = 0."""
+    gym = make_gym(character, cyclic_ref)
+    shard = gym.shards[0]
+    model, data = shard.model, mujoco.MjData(shard.model)
+    nq = shard.layout.nq
+    checked = 0
+    for frames in (None, [0, 7, 15, 22], [30, 37, 45, 52], None):  # None: a random reset
+        if frames is None:
+            shard.reset(torch.arange(4))
+        else:
+            shard.place(torch.arange(4), torch.zeros(4, dtype=torch.long), torch.tensor(frames))
+        for i in range(len(shard.models)):
+            data.qpos[:] = shard.state[i, 1 : 1 + nq]
+            mujoco.mj_kinematics(model, data)
+            low = lowest_point(model, data)
+            row = int(shard.ref.frame_index(shard.clip[i : i + 1], shard.t[i : i + 1])[0])
+            assert low >= -1e-5
+            if float(shard.lift[row]) > 0:
+                assert low < 1e-4
+                checked += 1
+    gym.close()
+    assert checked > 0  # the synthetic walk's feet do reach below its root's 0.95 m
+
+
+def test_nan_policy_ends_the_episode_after_one_step(character: Character, cyclic_ref: Reference):
+    """A policy returning NaN ends every episode after one step (2 frames, not marked a fall); the last
+    frame is non-finite as recorded, the characters are reset, and the next finite step is clean."""
+
+    def nan_policy(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+        return torch.full((sim.pos.shape[0], sim.pos.shape[1] - 1, 3), float("nan"))
+
+    gym = make_gym(character, cyclic_ref)
+    eps = gym.step(nan_policy)
+    assert len(eps) == N
+    for ep in eps:
+        assert ep.length == 2 and not ep.fell
+        assert torch.isfinite(ep.sim.flat()[0]).all()
+        assert not torch.isfinite(ep.sim.pos[1]).all()
+        assert torch.isnan(ep.target_rot).all()
+    assert all(torch.isfinite(s.sim.flat()).all() for s in gym.shards)
+    assert gym.step(zero_policy) == []
+    assert all(torch.isfinite(s.sim.flat()).all() for s in gym.shards)
+    gym.close()
+
+
+def test_same_seed_gives_identical_episodes(character: Character, once_ref: Reference):
+    """Two gyms with the same seed produce the same episodes, bit for bit; another seed starts elsewhere."""
+
+    def episodes(seed: int) -> list[Episode]:
+        gym = make_gym(character, once_ref, max_frames=12, seed=seed)
+        out = [ep for _, eps in run(gym, 25) for ep in eps]
+        gym.close()
+        return out
+
+    a, b, c = episodes(3), episodes(3), episodes(4)
+    assert len(a) == len(b) >= N
+    for x, y in zip(a, b, strict=True):
+        assert x.clip == y.clip and x.length == y.length and x.fell == y.fell
+        assert torch.equal(x.sim.flat(), y.sim.flat()) and torch.equal(x.kin.flat(), y.kin.flat())
+        assert torch.equal(x.target_rot, y.target_rot) and torch.equal(x.target_vel, y.target_vel)
+    assert not all(torch.equal(x.kin.pos[0], z.kin.pos[0]) for x, z in zip(a, c, strict=False))
+
+
+def test_gym_rejects_mismatched_rates(character: Character, cyclic_ref: Reference):
+    """Physics step times substeps must equal the reference frame time (2 x 1/240 s is not 1/60 s)."""
+    with pytest.raises(ValueError, match="substeps"):
+        Gym(character, cyclic_ref, GymConfig(characters=2, threads=1, substeps=2))
