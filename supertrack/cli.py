@@ -82,7 +82,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     from supertrack.character.reference import build_reference
     from supertrack.character.registry import get_character
-    from supertrack.learn.config import load_yaml, preset
+    from supertrack.learn.config import apply_overrides, load_yaml, preset
     from supertrack.learn.trainer import Trainer
     from supertrack.mocap.database import load_database
 
@@ -100,6 +100,10 @@ def cmd_train(args: argparse.Namespace) -> None:
         cfg.gym.seed = args.seed
         if args.characters:
             cfg.gym.characters = args.characters
+    try:
+        apply_overrides(cfg, args.set or [])
+    except ValueError as e:
+        raise SupertrackError(str(e)) from None
     if args.minutes is None and args.iterations is None:
         raise SupertrackError("give a budget: --minutes M or --iterations N")
     db = load_database(cfg.data)
@@ -172,7 +176,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     if os.path.exists(os.path.join(out, "checkpoint.pt")):
         raise SupertrackError(f"{out} already holds a run: remove it or pass --out")
     cmd_train(argparse.Namespace(data=args.data, preset="cpu", minutes=args.minutes, iterations=None, out=out,
-                                 resume=False, seed=0, characters=None, json=False))
+                                 resume=False, seed=0, characters=None, set=None, json=False))
     print("\nevaluating the trained policy (32 episodes, 10 s each at most):", flush=True)
     cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="trained", seed=0,
                                 json=False))
@@ -223,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     tr.add_argument("--seed", type=int, default=0, help="random seed")
     tr.add_argument("--characters", type=int, default=None, help="gym characters (default: the preset's)")
+    tr.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a setting, e.g. --set policy.lr=1e-4 --set keep_fraction=0.5 --set policy_lag=8")
     tr.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     tr.set_defaults(fn=cmd_train)
 

@@ -109,6 +109,24 @@ class Kinematics:
             vel[:, bodies] = vel[:, p] + torch.linalg.cross(wp, x - xp, dim=-1)
         return BodyState(pos, vel, rot, ang)
 
+    def joint_targets_to_q(self, joint_rot: Tensor, joint_vel: Tensor) -> tuple[Tensor, Tensor]:
+        """The joints' part of ``qpos`` and ``qvel`` (root excluded): ``[N, nq - 7]``, ``[N, nv - 6]``."""
+        lay = self.layout
+        n, dtype = joint_rot.shape[0], joint_rot.dtype
+        qpos = torch.empty(n, lay.nq - 7, dtype=dtype)
+        qvel = torch.empty(n, lay.nv - 6, dtype=dtype)
+        local = joint_rot
+        if not self.identity_frames:
+            local = quat_mul(quat_conj(self.character.body_quat[1:].to(dtype)), joint_rot)
+        if self.ball.numel():
+            qpos[:, self.ball_q - 7] = local[:, self.ball - 1]
+            qvel[:, self.ball_v - 6] = joint_vel[:, self.ball - 1]
+        if self.hinge.numel():
+            axis = self.character.hinge_axes[self.hinge].to(dtype)  # [H, 3]
+            qpos[:, self.hinge_q - 7] = (quat_to_rotvec(local[:, self.hinge - 1]) * axis).sum(-1)
+            qvel[:, self.hinge_v - 6] = (joint_vel[:, self.hinge - 1] * axis).sum(-1)
+        return qpos, qvel
+
     def joint_coordinates(self, root: BodyState, joint_rot: Tensor, joint_vel: Tensor) -> tuple[Tensor, Tensor]:
         """``qpos [N, nq]``, ``qvel [N, nv]`` that put the character in a reference pose.
 
@@ -123,14 +141,5 @@ class Kinematics:
         qpos[:, 3:7] = root.rot
         qvel[:, 0:3] = root.vel
         qvel[:, 3:6] = quat_rotate_inv(root.rot, root.ang)
-        local = joint_rot
-        if not self.identity_frames:
-            local = quat_mul(quat_conj(self.character.body_quat[1:].to(dtype)), joint_rot)  # [N, J, 4]
-        if self.ball.numel():
-            qpos[:, self.ball_q] = local[:, self.ball - 1]
-            qvel[:, self.ball_v] = joint_vel[:, self.ball - 1]
-        if self.hinge.numel():
-            axis = self.character.hinge_axes[self.hinge].to(dtype)  # [H, 3]
-            qpos[:, self.hinge_q] = (quat_to_rotvec(local[:, self.hinge - 1]) * axis).sum(-1)
-            qvel[:, self.hinge_v] = (joint_vel[:, self.hinge - 1] * axis).sum(-1)
+        qpos[:, 7:], qvel[:, 6:] = self.joint_targets_to_q(joint_rot, joint_vel)
         return qpos, qvel

@@ -24,6 +24,12 @@ class Window:
     target_rot: Tensor
     target_vel: Tensor
 
+    def to(self, device: torch.device) -> Window:
+        if device.type == "cpu":
+            return self
+        move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
+        return Window(self.sim.map(move), self.kin.map(move), move(self.target_rot), move(self.target_vel))
+
 
 class Buffer:
     """Frames of finished episodes in a ring of ``capacity`` frames (oldest overwritten first).

@@ -27,7 +27,7 @@ class Collector:
         self.sigma = sigma
         self.keep_fraction = keep_fraction
         self.steps_per_pull = steps_per_pull
-        self.policy = copy.deepcopy(policy).eval() if policy is not None else None
+        self.policy = copy.deepcopy(policy).cpu().eval() if policy is not None else None
         self.lock = threading.Lock()
         self.episodes: queue.Queue[tuple[Episode, bool]] = queue.Queue()  # (episode, kept)
         self.gen = torch.Generator().manual_seed(seed)
@@ -51,10 +51,10 @@ class Collector:
 
     def update_policy(self, policy: Policy, version: int) -> None:
         """Copy the learner's weights into the gym's policy."""
-        state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        state = {k: v.detach().to("cpu", copy=True) for k, v in policy.state_dict().items()}
         with self.lock:
             if self.policy is None:
-                self.policy = copy.deepcopy(policy).eval()
+                self.policy = copy.deepcopy(policy).cpu().eval()
             self.policy.load_state_dict(state)
             self.policy_version = version
 

@@ -102,3 +102,40 @@ def save_yaml(cfg: TrainConfig, path: Path) -> None:
 
 def load_yaml(path: Path) -> TrainConfig:
     return from_dict(yaml.safe_load(path.read_text()))
+
+
+def _fields(obj, prefix: str = "") -> list[str]:
+    out = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        out += _fields(v, f"{prefix}{f.name}.") if dataclasses.is_dataclass(v) else [prefix + f.name]
+    return out
+
+
+def apply_overrides(cfg: TrainConfig, items: list[str]) -> TrainConfig:
+    """Set fields from ``key=value`` strings at any depth, e.g. ``policy.lr=1e-4``, ``gym.characters=32``.
+
+    Values take the type of the field they replace; an unknown key raises ``ValueError`` listing
+    the known ones.
+    """
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r} is not key=value")
+        *path, name = key.strip().split(".")
+        obj = cfg
+        for part in path:
+            obj = getattr(obj, part, None)
+        if obj is None or not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
+            raise ValueError(f"unknown setting {key!r}; known: {_fields(cfg)}")
+        old = getattr(obj, name)
+        if isinstance(old, bool):
+            value = text.strip().lower() in ("1", "true", "yes", "on")
+        elif isinstance(old, int | float | str):
+            value = type(old)(text)
+        elif isinstance(old, list):
+            value = [t for t in text.split(",") if t]
+        else:
+            raise ValueError(f"setting {key!r} cannot be set from the command line")
+        setattr(obj, name, value)
+    return cfg

@@ -94,7 +94,7 @@ def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma
     x = win.sim[:, 0]
     preds, offsets = [], []
     for i in range(w - 1):
-        noise = sigma * torch.randn(*k_vel.shape[:1], *k_vel.shape[2:])
+        noise = sigma * torch.randn(*k_vel.shape[:1], *k_vel.shape[2:], device=k_vel.device)
         x, o = frame(policy, model, x, kin[:, i + 1], k_rot[:, i + 1], k_vel[:, i + 1], noise, dt)
         preds.append(x)
         offsets.append(o)

@@ -66,7 +66,11 @@ class Trainer:
         if resume and self.state is None:
             raise SupertrackError(f"--resume: no checkpoint in {self.out}")
         stats = empty_stats(character) if self.state else fit_stats(reference, character)
+        # The networks train on CUDA when there is one; the gym and its copy of the policy stay on the CPU.
+        self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.models = build_models(cfg, character, stats)
+        self.models.world_model.to(self.device)
+        self.models.policy.to(self.device)
         self.wm_opt = torch.optim.RAdam(self.models.world_model.net.parameters(), lr=cfg.world_model.lr)
         self.pol_opt = torch.optim.RAdam(self.models.policy.net.parameters(), lr=cfg.policy.lr)
         self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
@@ -136,13 +140,13 @@ class Trainer:
     # -- steps --------------------------------------------------------------------------------
     def _autocast(self):
         if self.cfg.bf16:
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _apply(self, opt, params, weights: LossWeights, terms: dict, clip: float) -> bool:
         """One optimiser step on the weighted terms; False (and no step) if the loss is not finite."""
-        if not weights.calibrated:
-            weights.calibrate(terms)
+        if not weights.calibrated and all(bool(torch.isfinite(v)) for v in terms.values()):
+            weights.calibrate(terms)  # never from a non-finite batch: NaN weights would poison every later step
         total = weights.total(terms)
         if not torch.isfinite(total):
             opt.zero_grad(set_to_none=True)
@@ -156,7 +160,7 @@ class Trainer:
 
     def world_model_step(self) -> dict[str, float]:
         c = self.cfg.world_model
-        win = self.buffer.sample(c.batch, c.window)
+        win = self.buffer.sample(c.batch, c.window).to(self.device)
         with self._autocast():
             terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
         ok = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
@@ -165,7 +169,7 @@ class Trainer:
     def policy_step(self) -> dict[str, float]:
         c = self.cfg.policy
         wm = self.models.world_model
-        win = self.buffer.sample(c.batch, c.window)
+        win = self.buffer.sample(c.batch, c.window).to(self.device)
         wm.requires_grad_(False)
         try:
             with self._autocast():

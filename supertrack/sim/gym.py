@@ -132,6 +132,7 @@ class GymShard:
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
         self.sim: BodyState | None = None
+        self._kin_now: BodyState | None = None  # the reference at each character's current frame
         cap = (self.cfg.max_frames or 512) + 1
         b, j = character.num_bodies, character.num_joints
         self.slots = _Slots(
@@ -182,6 +183,11 @@ class GymShard:
         self.t[idx] = frame
         self.slots.length[idx] = 0
         self.sim = self.read_state() if self.sim is None else self._merge_state(idx)
+        if self._kin_now is None:
+            self._kin_now = self.ref.lookup(self.clip, self.t)[0]
+        else:
+            for name in ("pos", "vel", "rot", "ang"):
+                getattr(self._kin_now, name)[idx] = getattr(kin, name)
 
     def read_state(self) -> BodyState:
         nq, nv = self.layout.nq, self.layout.nv
@@ -208,7 +214,7 @@ class GymShard:
         """One control step for every character; returns the episodes that finished."""
         cfg = self.cfg
         sim = self.sim
-        kin_now, _, _ = self.kinematic(0)
+        kin_now = self._kin_now
         kin_next, k_rot, k_vel = self.kinematic(1)
         offsets = mask_hinges(policy(sim, kin_next), self.character.hinge_axes[1:], self.character.hinge_mask)
         target_rot = pd_targets(offsets.float(), k_rot, cfg.alpha)
@@ -218,17 +224,19 @@ class GymShard:
         self.physics()
         self.t += 1
         self.sim = self.read_state()
+        self._kin_now = kin_next
         return self._finish(kin_next)
 
     def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
-        """Joint spring rest positions <- target rotations; ``qfrc_applied`` <- kd * target velocity."""
-        qpos_t, qvel_t = self.kin.joint_coordinates(
-            _zero_root(target_rot.shape[0]), target_rot.double(), target_vel.double()
-        )
-        springs = qpos_t.numpy()
+        """Joint spring rest positions <- target rotations; ``qfrc_applied`` <- kd * target velocity.
+
+        ``target_rot [N, J, 4]`` (body frame of each joint), ``target_vel [N, J, 3]`` (child frame).
+        """
+        springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
+        springs = springs.numpy()
         for i, m in enumerate(self.models):
-            m.qpos_spring[7:] = springs[i, 7:]
-        self._control[:, :, :] = (qvel_t.numpy() * self._kd_dof)[:, None, :]
+            m.qpos_spring[7:] = springs[i]
+        self._control[:, :, 6:] = (dof_vel.numpy() * self._kd_dof[6:])[:, None, :]
 
     def physics(self) -> None:
         """``substeps`` physics steps of every character, in MuJoCo's thread pool."""
@@ -347,8 +355,3 @@ def run_physics(pool, models, datas, state, control, out, sensor, threads: int) 
                         nstep=nstep, state=out, sensordata=sensor)
 
 
-def _zero_root(n: int) -> BodyState:
-    z3 = torch.zeros(n, 3, dtype=torch.float64)
-    rot = torch.zeros(n, 4, dtype=torch.float64)
-    rot[:, 0] = 1.0
-    return BodyState(z3, z3, rot, z3)

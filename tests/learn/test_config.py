@@ -1,0 +1,48 @@
+"""Tests of the training configuration: presets and the config.yaml round trip."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from supertrack.learn.config import TrainConfig, from_dict, load_yaml, preset, save_yaml, to_dict
+from supertrack.learn.networks import NetConfig
+
+
+def test_presets_carry_their_names_and_sizes():
+    """'cpu' and 'paper' are the known presets; 'paper' has Table 1's sizes."""
+    cpu, paper = preset("cpu"), preset("paper")
+    assert cpu.preset == "cpu" and paper.preset == "paper"
+    assert paper.world_model.net == NetConfig(5, 1024) and paper.policy.net == NetConfig(5, 1024)
+    assert (paper.world_model.batch, paper.policy.batch) == (2048, 1024)
+    assert (paper.world_model.window, paper.policy.window) == (8, 32)
+    assert (paper.world_model.lr, paper.policy.lr) == (1e-3, 1e-4)
+    assert paper.gym.characters == 256 and paper.policy.sigma == 0.1
+    assert cpu.world_model.window == 8 and cpu.policy.window == 32
+
+
+def test_unknown_preset_is_a_value_error():
+    """An unknown preset name raises ValueError naming the known ones."""
+    with pytest.raises(ValueError, match="cpu"):
+        preset("gpu")
+
+
+@pytest.mark.parametrize("name", ["cpu", "paper"])
+def test_yaml_round_trip(tmp_path: Path, name: str):
+    """A config saved to config.yaml and loaded back equals the original, field for field."""
+    cfg = preset(name)
+    cfg.data = ["a.bvh", "deepmimic:walk,run"]
+    cfg.gym.characters, cfg.policy.net, cfg.seed, cfg.keep_fraction = 7, NetConfig(2, 64), 5, 0.5
+    save_yaml(cfg, tmp_path / "config.yaml")
+    back = load_yaml(tmp_path / "config.yaml")
+    assert isinstance(back, TrainConfig) and back == cfg
+    assert to_dict(back) == to_dict(cfg)
+
+
+def test_unknown_config_key_is_an_error():
+    """from_dict refuses keys it does not know."""
+    d = to_dict(preset("cpu"))
+    d["no_such_setting"] = 1
+    with pytest.raises(TypeError):
+        from_dict(d)
