@@ -112,7 +112,7 @@ def test_local_accelerations_of_constant_acceleration():
 
 
 def test_normalizer_round_trip_and_min_std():
-    """Normalizer.fit gives zero-mean unit-std outputs, inverse undoes forward, and a constant feature's std is min_std."""
+    """Normalizer.fit gives zero-mean unit-std outputs, inverse undoes forward, a constant feature gets min_std."""
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(2000, 3, generator=gen) * torch.tensor([2.0, 0.5, 0.0]) + torch.tensor([1.0, -3.0, 7.0])
     norm = Normalizer.fit(x, min_std=0.05)

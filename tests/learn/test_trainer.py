@@ -34,6 +34,14 @@ def reference(character: Character) -> Reference:
     return build_reference([synthetic_clip()], character)
 
 
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    """Put torch's thread count back after each test (the Trainer sets it)."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
 def tiny_config(seed: int = 0) -> TrainConfig:
     """The cpu preset shrunk to run in seconds: 8 characters, 2 x 64 networks, small batches, no compile."""
     cfg = preset("cpu")
@@ -103,7 +111,7 @@ def test_world_model_and_policy_losses_fall(character: Character, reference: Ref
         close(tr)
     for key in ("world_model/pos", "world_model/vel", "policy/lpos"):
         values = [r[key] for r in rows]
-        assert all(map(lambda v: v == v, values)), key  # no NaN
+        assert all(v == v for v in values), key  # no NaN
         first, last = statistics.mean(values[:10]), statistics.mean(values[-10:])
         assert last < 0.95 * first, (key, first, last)
     assert tr.bad_steps == 0 and tr.wm_weights.calibrated and tr.pol_weights.calibrated

@@ -1,0 +1,91 @@
+"""Tests of the evaluation: survival keys within the horizon, bounded figures, determinism per seed, falls."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from conftest import synthetic_clip
+
+from supertrack.character.character import Character
+from supertrack.character.from_skeleton import build_from_skeleton
+from supertrack.character.reference import Reference, build_reference
+from supertrack.eval.evaluate import EPISODE_FRAMES, EvalConfig, evaluate
+from supertrack.learn.features import fit_stats
+from supertrack.learn.networks import NetConfig, Policy
+from supertrack.sim.gym import GymConfig, zero_policy
+from supertrack.state import BodyState
+
+
+@pytest.fixture(scope="module")
+def character() -> Character:
+    """The synthetic character."""
+    clip = synthetic_clip()
+    return build_from_skeleton(clip.skeleton, "syn", [clip])
+
+
+@pytest.fixture(scope="module")
+def reference(character: Character) -> Reference:
+    """The 120-frame synthetic walk."""
+    return build_reference([synthetic_clip()], character)
+
+
+def huge_offsets(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+    """Offsets of 2 on every axis of every joint (about 400 degrees of target rotation): the character collapses."""
+    return torch.full((sim.pos.shape[0], sim.pos.shape[1] - 1, 3), 2.0)
+
+
+def run(character: Character, reference: Reference, policy=zero_policy, seconds: float = 2.0, seed: int = 0) -> dict:
+    """evaluate() with 4 episodes."""
+    return evaluate(character, reference, policy, GymConfig(), EvalConfig(episodes=4, max_seconds=seconds, seed=seed))
+
+
+def test_zero_policy_figures_are_well_formed(character: Character, reference: Reference):
+    """With max_seconds 2 no survival time (5, 10, 30, 60 s) is reported; the episode length is in [0, 1], the
+    errors are finite and non-negative and the curve starts alive."""
+    r = run(character, reference)
+    assert r["survival"] == {} and r["episodes"] == 4 and r["max_seconds"] == 2.0
+    assert 0.0 <= r["normalized_episode_length"] <= 1.0
+    assert r["normalized_episode_length"] <= 2.0 * 60 / EPISODE_FRAMES + 1e-9
+    for key in ("pos_err_w_m", "pos_err_l_m", "rot_err_rad", "mean_survival_s"):
+        assert math.isfinite(r[key]) and r[key] >= 0.0, key
+    curve = r["survival_curve"]
+    assert len(curve) == round(2.0 / r["survival_curve_dt_s"]) and curve[0] == 1.0
+    assert all(0.0 <= c <= 1.0 for c in curve) and all(a >= b for a, b in zip(curve, curve[1:], strict=False))
+
+
+def test_survival_keys_are_those_within_max_seconds(character: Character, reference: Reference):
+    """max_seconds 10.5 reports S(5 s) and S(10 s) only."""
+    r = run(character, reference, huge_offsets, seconds=10.5)
+    assert list(r["survival"]) == ["5s", "10s"]
+
+
+def test_same_seed_gives_identical_results(character: Character, reference: Reference):
+    """Two evaluations with the same seed return identical dicts; another seed starts elsewhere."""
+    a, b = run(character, reference, seed=3), run(character, reference, seed=3)
+    assert a == b
+    c = run(character, reference, seed=4)
+    assert set(c) == set(a) and c["seed"] == 4
+    assert c != {**a, "seed": 4}
+
+
+def test_a_collapsing_policy_survives_nothing(character: Character, reference: Reference):
+    """A policy of huge offsets makes every character fall as soon as falls count (48 frames): S(5 s) = 0 and
+    the normalised episode length is about 48 / 512."""
+    r = run(character, reference, huge_offsets, seconds=6.0)
+    assert r["survival"] == {"5s": 0.0}
+    assert r["normalized_episode_length"] < 0.15
+    assert r["mean_survival_s"] < 1.5
+    assert r["survival_curve"][-1] == 0.0
+
+
+def test_a_network_policy_can_be_evaluated(character: Character, reference: Reference):
+    """A Policy module (as a trained run holds) evaluates without gradients and gives the same keys."""
+    torch.manual_seed(0)
+    stats = fit_stats(reference, character)
+    pol = Policy(character.num_bodies, character.num_joints, NetConfig(1, 16), stats.state,
+                 character.hinge_axes[1:], character.hinge_mask).eval()
+    r = run(character, reference, pol, seconds=1.0)
+    assert set(r) == set(run(character, reference, seconds=1.0))
+    assert 0.0 <= r["normalized_episode_length"] <= 1.0

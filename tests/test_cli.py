@@ -1,0 +1,131 @@
+"""Tests of the command line: bad input is one 'supertrack: error:' line with exit status 2; --json output."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from supertrack.cli import main
+
+
+def bvh_text(frames: int = 11, frame_time: float = 1.0 / 30.0, values: list[str] | None = None,
+             declared: int | None = None) -> str:
+    """A 3-joint chain (Hips -> Spine -> Head, 170 cm tall, Y up) with ``frames`` frame lines of 9 values.
+
+    ``values`` replaces the last frame's values; ``declared`` is the frame count written in the header.
+    """
+    lines = [
+        "HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 90 0",
+        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation",
+        "  JOINT Spine", "  {", "    OFFSET 0 50 0", "    CHANNELS 3 Zrotation Xrotation Yrotation",
+        "    JOINT Head", "    {", "      OFFSET 0 60 0", "      End Site", "      {", "        OFFSET 0 60 0",
+        "      }", "    }", "  }", "}",
+        "MOTION", f"Frames: {frames if declared is None else declared}", f"Frame Time: {frame_time!r}",
+    ]
+    rows = [[f"{2.0 * i:g}", "90", "0", "0", "0", "0", f"{i:g}", "0", "0"] for i in range(frames)]
+    if values is not None:
+        rows[-1] = values
+    return "\n".join(lines + [" ".join(r) for r in rows]) + "\n"
+
+
+def expect_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    """Run the CLI, assert exit status 2 and exactly one stderr line 'supertrack: error: ...'; that line."""
+    code = main(argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith("supertrack: error:"), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture(autouse=True)
+def no_downloads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """DeepMimic data from an empty folder and the cache in tmp_path, so nothing is ever fetched."""
+    empty = tmp_path / "no_data"
+    empty.mkdir()
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(empty))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    return empty
+
+
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    """Put torch's thread count back after each test (the eval command sets it)."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_inspect_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """data inspect of a path that does not exist is a clean error naming it."""
+    line = expect_error(capsys, ["data", "inspect", str(tmp_path / "nothing.bvh")])
+    assert "nothing.bvh" in line
+
+
+def test_inspect_truncated_bvh(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """A BVH file with fewer frame lines than it declares is a clean error naming the file."""
+    path = tmp_path / "cut.bvh"
+    path.write_text(bvh_text(frames=5, declared=9))
+    line = expect_error(capsys, ["data", "inspect", str(path)])
+    assert "cut.bvh" in line and "expected 9 frames" in line
+
+
+def test_inspect_bvh_with_nan(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """A BVH frame holding NaN is a clean error naming the file."""
+    path = tmp_path / "nan.bvh"
+    path.write_text(bvh_text(values=["0", "90", "0", "0", "nan", "0", "0", "0", "0"]))
+    line = expect_error(capsys, ["data", "inspect", str(path)])
+    assert "nan.bvh" in line and "nan" in line.lower()
+
+
+def test_eval_of_a_folder_that_is_not_a_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """eval of an existing folder without config.yaml and checkpoint.pt is a clean error."""
+    folder = tmp_path / "not_a_run"
+    folder.mkdir()
+    line = expect_error(capsys, ["eval", str(folder)])
+    assert "not a run folder" in line
+
+
+def test_train_resume_on_an_empty_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """train --resume with an --out holding no run is a clean error and writes nothing there."""
+    out = tmp_path / "empty_run"
+    out.mkdir()
+    expect_error(capsys, ["train", "--resume", "--out", str(out), "--iterations", "1"])
+    assert list(out.iterdir()) == []
+
+
+def test_unknown_deepmimic_clip(capsys: pytest.CaptureFixture[str], no_downloads: Path):
+    """deepmimic:nosuchclip is a clean error naming the clip, without any download."""
+    line = expect_error(capsys, ["data", "inspect", "deepmimic:nosuchclip"])
+    assert "nosuchclip" in line
+    assert list(no_downloads.iterdir()) == [] and not (no_downloads.parent / "cache").exists()
+
+
+def test_unknown_deepmimic_clip_with_data_present(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]):
+    """With a data folder holding one clip, an unknown clip name is still a clean error."""
+    data = tmp_path / "dm"
+    data.mkdir()
+    (data / "humanoid3d_walk.txt").write_text('{"Loop": "wrap", "Frames": []}')
+    (data / "humanoid3d_character.txt").write_text("{}")
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(data))
+    line = expect_error(capsys, ["data", "inspect", "deepmimic:nosuchclip"])
+    assert "nosuchclip" in line
+
+
+def test_inspect_json_of_a_synthetic_bvh(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """data inspect --json prints a JSON object as its last stdout line: 11 frames at 30 fps are 21 at 60 Hz."""
+    path = tmp_path / "walk.bvh"
+    path.write_text(bvh_text(frames=11, frame_time=1.0 / 30.0))
+    assert main(["data", "inspect", "--json", str(path)]) == 0
+    out = capsys.readouterr().out
+    last = json.loads(out.strip().splitlines()[-1])
+    assert isinstance(last, dict) and last["kind"] == "bvh" and last["total_frames_60hz"] == 21
+    (clip,) = last["clips"]
+    assert clip["clip"] == "walk" and clip["frames_60hz"] == 21 and clip["source_fps"] == 30.0
+    assert clip["joints"] == 3 and clip["units"] == "cm" and not clip["cyclic"]
+    assert clip["duration_s"] == pytest.approx(1 / 3, abs=1e-3)
