@@ -45,7 +45,7 @@ def _setup_threads(threads: int | None) -> int:
 
 
 def build_world(data: str | list[str], characters: int, threads: int, seed: int = 0,
-                character: str = "auto", units: str | None = None, max_frames: int = 512):
+                character: str = "auto", units: str | None = None, max_frames: int = 512, compile: bool = False):
     """Database, character, reference and gym for a data spec."""
     from supertrack.character.reference import build_reference
     from supertrack.character.registry import get_character
@@ -55,7 +55,8 @@ def build_world(data: str | list[str], characters: int, threads: int, seed: int 
     db = load_database(data, units=units)
     char = get_character(character, db)
     ref = build_reference(db.clips, char, db.weights)
-    gym = Gym(char, ref, GymConfig(characters=characters, threads=threads, seed=seed, max_frames=max_frames))
+    gym = Gym(char, ref, GymConfig(characters=characters, threads=threads, seed=seed, max_frames=max_frames,
+                                   compile=compile))
     return db, char, ref, gym
 
 
@@ -65,7 +66,8 @@ def cmd_bench_gym(args: argparse.Namespace) -> None:
 
     threads = args.threads or os.cpu_count() or 1
     _setup_threads(1)  # the gym's tensors are small: torch's own threads would only compete with MuJoCo's
-    _, char, _, gym = build_world(args.data, args.characters, threads, character=args.character)
+    _, char, _, gym = build_world(args.data, args.characters, threads, character=args.character,
+                                  compile=not args.no_compile)
     print(f"bench gym: {char.name}, {args.characters} characters, {threads} threads, {args.seconds:.0f} s",
           flush=True)
     result = bench_gym(gym, args.seconds)
@@ -196,6 +198,91 @@ characters still up after t seconds; position error is the mean distance between
 mocap bodies. A few minutes of training on a CPU is a start: see README.md for 30-minute figures.""")
 
 
+# -- export: the policy as ONNX, its evaluation and its cost ----------------------------------
+def cmd_export(args: argparse.Namespace) -> None:
+    from supertrack.eval.run import open_run
+    from supertrack.export.onnx_export import export_run
+
+    _setup_threads(1)
+    run = open_run(args.run, args.data)
+    meta = export_run(run, args.out, args.precision)
+    folder = os.path.dirname(os.path.abspath(args.out))
+    check = meta["parity_vs_pytorch"]["reference_frames"]
+    print(f"export: {args.run} (iteration {run.iteration}, {run.character.name}) -> {args.out} ({args.precision}); "
+          f"beside it {os.path.basename(args.out)[:-5]}.json, reference.npz, character.xml in {folder}")
+    print(f"inputs: sim_/kin_ pos, vel [N, {len(meta['bodies'])}, 3], rot [N, {len(meta['bodies'])}, 4], ang; "
+          f"outputs: target_rot [N, {len(meta['joints'])}, 4], target_vel [N, {len(meta['joints'])}, 3]; "
+          f"ONNX Runtime vs PyTorch on reference frames: {check['target_rot']:.1e} (rotations), "
+          f"{check['target_vel']:.1e} rad/s")
+    if args.json:
+        _print_json({"onnx": os.path.abspath(args.out), **{k: meta[k] for k in
+                     ("precision", "character", "bodies", "joint_names", "control_rate_hz", "parity_vs_pytorch")}})
+
+
+def cmd_eval_onnx(args: argparse.Namespace) -> None:
+    from supertrack.export.eval_onnx import evaluate_onnx
+
+    _setup_threads(1)
+    print(f"eval-onnx: {args.policy} in ONNX Runtime, {args.episodes} episodes, up to {args.max_seconds:.0f} s",
+          flush=True)
+    result = evaluate_onnx(args.policy, args.run, args.episodes, args.max_seconds, args.seed, args.threads,
+                           progress=lambda m: print(m, flush=True))
+    s = result["survival"]
+    print(f"normalised episode length {result['normalized_episode_length']:.3f} "
+          f"(+-{result['normalized_episode_length_ci95']:.3f}); survival "
+          + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
+          + f"; position error {result['pos_err_w_m']:.3f} m world, {result['pos_err_l_m']:.3f} m local; "
+          f"joint rotation error {result['rot_err_rad']:.3f} rad")
+    if args.json:
+        _print_json(result)
+
+
+def cmd_bench_inference(args: argparse.Namespace) -> None:
+    from supertrack.bench.inference import bench_inference
+    from supertrack.eval.run import open_run
+
+    if args.repeats < 1:
+        raise SupertrackError("--repeats must be at least 1")
+    _setup_threads(1)
+    run = open_run(args.run)
+    print(f"bench inference: {args.run} (iteration {run.iteration}), single thread, batch 1 and 64, "
+          f"{args.repeats} timed calls each", flush=True)
+    result = bench_inference(run, args.repeats, progress=lambda m: print(m, flush=True))
+    print(f"cpu {result['cpu']} ({', '.join(result['cpu_flags'])}); paper-size 5x1024: " + "; ".join(
+        f"{v} {r['batch1_us']:.0f} us at batch 1, {r['batch64_us_per_character']:.1f} us/character at batch 64"
+        for v, r in result["paper_size"].items()))
+    if args.json:
+        _print_json(result)
+
+
+def _add_export_parsers(sub, bench) -> None:
+    """``export``, ``eval-onnx`` and ``bench inference``."""
+    ex = sub.add_parser("export", help="the trained policy as one ONNX file (+ JSON sidecar, reference, MJCF)")
+    ex.add_argument("run", help="run folder")
+    ex.add_argument("--out", default="policy.onnx", help="ONNX file to write (default policy.onnx)")
+    ex.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+                    help="int8: the MLP's weights in int8, activations quantised per call (default fp32)")
+    ex.add_argument("--data", default=None, help="data for reference.npz (default: the run's)")
+    ex.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    ex.set_defaults(fn=cmd_export)
+
+    eo = sub.add_parser("eval-onnx", help="`supertrack eval` of an exported policy, run by ONNX Runtime")
+    eo.add_argument("policy", help="policy .onnx written by `supertrack export`")
+    eo.add_argument("--run", default=None, help="run folder (default: the one named in the sidecar)")
+    eo.add_argument("--episodes", type=int, default=64, help="evaluation episodes (default 64)")
+    eo.add_argument("--max-seconds", type=float, default=60.0, help="survival horizon (default 60)")
+    eo.add_argument("--seed", type=int, default=0, help="random starts (same seed, same starts as eval)")
+    eo.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads (default 1)")
+    eo.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    eo.set_defaults(fn=cmd_eval_onnx)
+
+    bi = bench.add_parser("inference", help="microseconds per policy call: PyTorch vs ONNX Runtime fp32/int8")
+    bi.add_argument("run", help="run folder")
+    bi.add_argument("--repeats", type=int, default=200, help="timed calls per figure (default 200)")
+    bi.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bi.set_defaults(fn=cmd_bench_inference)
+
+
 # -- parser ----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="supertrack", description=__doc__.splitlines()[0])
@@ -215,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--characters", type=int, default=256, help="characters in parallel (default 256)")
     bg.add_argument("--seconds", type=float, default=20.0, help="measuring time (default 20)")
     bg.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
+    bg.add_argument("--no-compile", action="store_true", help="eager PyTorch for the per-step maths")
     bg.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bg.set_defaults(fn=cmd_bench_gym)
 
@@ -253,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--minutes", type=float, default=5.0, help="training time (default 5)")
     demo.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     demo.set_defaults(fn=cmd_demo)
+
+    _add_export_parsers(sub, bench)
     return p
 
 

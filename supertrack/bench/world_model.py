@@ -21,7 +21,7 @@ HORIZONS = (8, 32)
 
 def bench_world_model(run: Run, windows: int = 512, seed: int = 12345, progress=print) -> dict:
     cfg = run.config
-    gym = Gym(run.character, run.reference, GymConfig(**{**cfg.gym.__dict__, "seed": seed}))
+    gym = Gym(run.character, run.reference, GymConfig(**{**cfg.gym.__dict__, "seed": seed, "compile": False}))
     collector = Collector(gym, run.models.policy, cfg.policy.sigma, seed=seed)
     buffer = Buffer(100_000, run.character.num_bodies, run.character.num_joints, seed=seed)
     horizon = max(HORIZONS)

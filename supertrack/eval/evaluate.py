@@ -49,7 +49,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
              cfg: EvalConfig, progress=None) -> dict:
     """Run the evaluation episodes; returns the JSON-ready figures (see the module docstring)."""
     n = cfg.episodes
-    shard = GymShard(character, reference, replace(gym_cfg, max_frames=0), n, seed=cfg.seed)
+    shard = GymShard(character, reference, replace(gym_cfg, max_frames=0, compile=False), n, seed=cfg.seed)
     fps = reference.fps
     frames = int(round(cfg.max_seconds * fps))
     alive = torch.ones(n, dtype=torch.bool)

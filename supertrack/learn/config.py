@@ -65,14 +65,14 @@ def preset(name: str) -> TrainConfig:
         # and small batches keep an iteration near 0.3 s, so 30 minutes give several thousand.
         return TrainConfig(
             preset="cpu",
-            gym=GymConfig(characters=64, threads=1),
+            gym=GymConfig(characters=64, threads=1, compile=True),
             world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3),
             policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4),
         )
     if name == "paper":
         return TrainConfig(
             preset="paper",
-            gym=GymConfig(characters=256, threads=1),
+            gym=GymConfig(characters=256, threads=1, compile=True),
             world_model=WorldModelConfig(NetConfig(5, 1024), batch=2048, window=8, lr=1e-3),
             policy=PolicyConfig(NetConfig(5, 1024), batch=1024, window=32, lr=1e-4),
             learner_threads=1,

@@ -54,6 +54,7 @@ class GymConfig:
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
     alpha: float = ALPHA  # rad, offset scale
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
+    compile: bool = False  # torch.compile the per-step state reading (faster steps, ~1 min to start)
     seed: int = 0
 
 
@@ -106,7 +107,8 @@ class GymShard:
     docstring. :class:`Gym` runs one shard per thread."""
 
     def __init__(self, character: Character, reference: Reference, config: GymConfig, characters: int,
-                 seed: int, lift: Tensor | None = None):
+                 seed: int, lift: Tensor | None = None, kinematics: Kinematics | None = None,
+                 maths: StepMaths | None = None):
         self.character = character
         self.ref = reference
         self.cfg = config
@@ -117,7 +119,8 @@ class GymShard:
         self.model = base
         self.models = [copy.copy(base) for _ in range(n)]
         self.data = mujoco.MjData(base)
-        self.kin = Kinematics(character)
+        self.kin = kinematics or Kinematics(character)
+        self.maths = maths or StepMaths(self.kin, config.alpha, config.target_velocity, config.compile)
         self.layout = self.kin.layout
         self._spring_adr = self._spring_addresses()
         self.nstate = mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -193,7 +196,7 @@ class GymShard:
         nq, nv = self.layout.nq, self.layout.nv
         qpos = torch.from_numpy(self.state[:, 1 : 1 + nq])
         qvel = torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
-        return self.kin.body_states(qpos, qvel).map(lambda t: t.float())
+        return self.maths.read(qpos, qvel)
 
     def _merge_state(self, idx: Tensor) -> BodyState:
         nq, nv = self.layout.nq, self.layout.nv
@@ -212,14 +215,11 @@ class GymShard:
     @torch.no_grad()
     def step(self, policy: Policy = zero_policy) -> list[Episode]:
         """One control step for every character; returns the episodes that finished."""
-        cfg = self.cfg
         sim = self.sim
         kin_now = self._kin_now
         kin_next, k_rot, k_vel = self.kinematic(1)
-        offsets = mask_hinges(policy(sim, kin_next), self.character.hinge_axes[1:], self.character.hinge_mask)
-        target_rot = pd_targets(offsets.float(), k_rot, cfg.alpha)
-        target_vel = k_vel if cfg.target_velocity else torch.zeros_like(k_vel)
-        self.apply_targets(target_rot, target_vel)
+        target_rot, target_vel, springs, dof_vel = self.maths.targets(policy(sim, kin_next), k_rot, k_vel)
+        self._set_springs(springs, dof_vel)
         self._record(sim, kin_now, target_rot, target_vel)
         self.physics()
         self.t += 1
@@ -233,6 +233,10 @@ class GymShard:
         ``target_rot [N, J, 4]`` (body frame of each joint), ``target_vel [N, J, 3]`` (child frame).
         """
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
+        self._set_springs(springs, dof_vel)
+
+    def _set_springs(self, springs: Tensor, dof_vel: Tensor) -> None:
+        """``springs [N, nq - 7]`` into each model's ``qpos_spring``; ``kd * dof_vel`` as forces."""
         springs = springs.numpy()
         for i, m in enumerate(self.models):
             m.qpos_spring[7:] = springs[i]
@@ -298,8 +302,11 @@ class Gym:
         k = max(1, min(cfg.threads, cfg.characters))
         sizes = [cfg.characters // k + (1 if i < cfg.characters % k else 0) for i in range(k)]
         first = GymShard(character, reference, cfg, sizes[0], cfg.seed * 1000)
-        self.shards = [first] + [GymShard(character, reference, cfg, n, cfg.seed * 1000 + i, first.lift)
-                                 for i, n in enumerate(sizes[1:], start=1)]
+        self.shards = [first] + [GymShard(character, reference, cfg, n, cfg.seed * 1000 + i, first.lift, first.kin,
+                                          first.maths) for i, n in enumerate(sizes[1:], start=1)]
+        if cfg.compile:
+            for shard in self.shards:  # compile now, in one thread, rather than in the first steps
+                shard.read_state()
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
 
     @property
@@ -320,6 +327,32 @@ class Gym:
     def close(self) -> None:
         if self.executor is not None:
             self.executor.shutdown(wait=True)
+
+
+class StepMaths:
+    """The per-step tensor maths of a shard, optionally compiled (shared by all shards of a gym).
+
+    ``read(qpos, qvel) -> BodyState`` (float32) and ``targets(offsets, k_rot, k_vel) ->
+    (target_rot, target_vel, springs, dof_vel)`` (PD targets and their joint-coordinate form).
+    """
+
+    def __init__(self, kin: Kinematics, alpha: float, target_velocity: bool, compile: bool):
+        self.kin = kin
+        self.alpha = alpha
+        self.target_velocity = target_velocity
+        self.read = torch.compile(self._read, dynamic=False) if compile else self._read
+        self.targets = torch.compile(self._targets, dynamic=False) if compile else self._targets
+
+    def _read(self, qpos: Tensor, qvel: Tensor) -> BodyState:
+        return self.kin.body_states(qpos, qvel).map(lambda t: t.float())
+
+    def _targets(self, offsets: Tensor, k_rot: Tensor, k_vel: Tensor):
+        c = self.kin.character
+        offsets = mask_hinges(offsets.float(), c.hinge_axes[1:], c.hinge_mask)
+        target_rot = pd_targets(offsets, k_rot, self.alpha)
+        target_vel = k_vel if self.target_velocity else torch.zeros_like(k_vel)
+        springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
+        return target_rot, target_vel, springs, dof_vel
 
 
 def _run_shard(shard: GymShard, policy: Policy, steps: int) -> list[Episode]:
