@@ -141,6 +141,16 @@ def cmd_eval(args: argparse.Namespace) -> None:
     result = evaluate(char, ref, policy, gym_cfg, EvalConfig(args.episodes, args.max_seconds, args.seed),
                       progress=lambda m: print(m, flush=True))
     result = {"policy": name, "run": args.run, "clips": ref.names, **result}
+    if args.run is not None and not args.no_plots:
+        from pathlib import Path
+
+        from supertrack.eval.plots import plot_survival, plot_training
+
+        folder = Path(args.run)
+        result["survival_png"] = str(plot_survival({f"{name} policy": result}, folder / "survival.png"))
+        if (folder / "metrics.jsonl").exists() and (folder / "metrics.jsonl").stat().st_size:
+            result["training_png"] = str(plot_training(folder / "metrics.jsonl", folder / "training.png"))
+        print("wrote " + ", ".join(result[k] for k in ("survival_png", "training_png") if k in result))
     s = result["survival"]
     print(f"normalised episode length {result['normalized_episode_length']:.3f} "
           f"(+-{result['normalized_episode_length_ci95']:.3f}); survival "
@@ -149,6 +159,26 @@ def cmd_eval(args: argparse.Namespace) -> None:
           f"joint rotation error {result['rot_err_rad']:.3f} rad")
     if args.json:
         _print_json(result)
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from supertrack.eval.run import open_run
+    from supertrack.viz.video import render_tracking
+
+    _setup_threads(1)
+    run = open_run(args.run)
+    print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
+    path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True))
+    print(f"wrote {path}")
+
+
+def cmd_render_world_model(args: argparse.Namespace) -> None:
+    from supertrack.eval.run import open_run
+    from supertrack.viz.video import render_world_model
+
+    _setup_threads(1)
+    path = render_world_model(open_run(args.run), args.out)
+    print(f"wrote {path}")
 
 
 def cmd_bench_world_model(args: argparse.Namespace) -> None:
@@ -181,10 +211,12 @@ def cmd_demo(args: argparse.Namespace) -> None:
                                  resume=False, seed=0, characters=None, set=None, json=False))
     print("\nevaluating the trained policy (32 episodes, 10 s each at most):", flush=True)
     cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="trained", seed=0,
-                                json=False))
+                                no_plots=False, json=False))
     print("\nand plain PD towards the mocap (the floor), on the same starts:", flush=True)
     cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="zero", seed=0,
-                                json=False))
+                                no_plots=True, json=False))
+    print("\nrendering 8 s of the trained character with the mocap as a ghost:", flush=True)
+    cmd_render(argparse.Namespace(run=out, out=os.path.join(out, "tracking.mp4"), seconds=8.0, clip=None))
     print(f"""
 demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
   config.yaml     the resolved settings of the run
@@ -192,6 +224,9 @@ demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
   metrics.jsonl   one line per log step: iteration, samples, normalised episode length, every loss term
   tb/             the same for TensorBoard (tensorboard --logdir {out}/tb)
   checkpoint.pt   the networks; continue with: supertrack train --out {out} --resume --minutes 30
+  survival.png    S(t): the fraction of characters still up after t seconds (trained policy)
+  training.png    normalised episode length and every loss term against time and iterations
+  tracking.mp4    the simulated character (solid) following the mocap (blue ghost)
 What the figures mean: normalised episode length is how much of a 512-frame (8.5 s) episode the
 character lasts before its head is 25 cm off the mocap's; survival S(t) is the fraction of
 characters still up after t seconds; position error is the mean distance between simulated and
@@ -327,8 +362,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-seconds", type=float, default=60.0, help="survival horizon (default 60)")
     ev.add_argument("--policy", choices=["trained", "zero"], default="trained", help="zero: plain PD floor")
     ev.add_argument("--seed", type=int, default=0, help="random starts (same seed, same numbers)")
+    ev.add_argument("--no-plots", action="store_true", help="do not write survival.png / training.png")
     ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ev.set_defaults(fn=cmd_eval)
+
+    rd = sub.add_parser("render", help="video of the policy tracking a clip, the mocap as a ghost")
+    rd.add_argument("run", help="run folder")
+    rd.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif")
+    rd.add_argument("--seconds", type=float, default=10.0, help="length (default 10)")
+    rd.add_argument("--clip", default=None, help="clip name (default: the first)")
+    rd.set_defaults(fn=cmd_render)
+
+    rw = sub.add_parser("render-world-model", help="the world model's open-loop prediction beside the simulation")
+    rw.add_argument("run", help="run folder")
+    rw.add_argument("--out", required=True, help="FILE.png (four moments), .mp4 or .gif")
+    rw.set_defaults(fn=cmd_render_world_model)
 
     bw = bench.add_parser("world-model", help="open-loop world-model error against constant velocity")
     bw.add_argument("run", help="run folder")

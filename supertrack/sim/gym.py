@@ -47,7 +47,7 @@ class GymConfig:
     """Settings of the gym (METHOD.md §4)."""
 
     characters: int = 256  # characters simulated in parallel
-    threads: int = 2  # MuJoCo rollout threads
+    threads: int = 2  # shards of characters, each stepped by its own thread
     substeps: int = 4  # physics steps (240 Hz) per control step (60 Hz)
     max_frames: int = 512  # an episode ends at this length (0: no cap, as in evaluation)
     min_frames: int = 48  # falls are not checked before this many frames
@@ -122,7 +122,6 @@ class GymShard:
         self.kin = kinematics or Kinematics(character)
         self.maths = maths or StepMaths(self.kin, config.alpha, config.target_velocity, config.compile)
         self.layout = self.kin.layout
-        self._spring_adr = self._spring_addresses()
         self.nstate = mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         self.ncontrol = base.nv
         self.state = np.zeros((n, self.nstate))
@@ -146,12 +145,6 @@ class GymShard:
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
-    def _spring_addresses(self) -> list[tuple[int, int]]:
-        """``(qpos_spring address, size)`` of each joint, body 1..B-1."""
-        sizes = {"ball": 4, "hinge": 1}
-        return [(self.layout.qpos_adr[b], sizes[self.character.joint_dofs[b]])
-                for b in range(1, self.character.num_bodies)]
-
     def _dof_damping(self, model: mujoco.MjModel) -> np.ndarray:
         return np.asarray(model.dof_damping, dtype=np.float64).copy()
 

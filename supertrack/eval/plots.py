@@ -1,0 +1,70 @@
+"""The figures a person looks at: the survival curve S(t) and the training curves."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def plot_survival(curves: dict[str, dict], path: str | Path) -> Path:
+    """S(t) of one or more evaluations (``{label: eval result}``), like the paper's Fig. 4."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, res in curves.items():
+        dt = res["survival_curve_dt_s"]
+        t = [dt * (i + 1) for i in range(len(res["survival_curve"]))]
+        ax.plot(t, res["survival_curve"], label=f"{label} (n={res['episodes']})")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("fraction of characters alive, S(t)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title("survival from random reference starts, deterministic policy")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        if line.strip():
+            rows.append(json.loads(line))
+    return rows
+
+
+def plot_training(metrics: str | Path, path: str | Path) -> Path:
+    """Normalised episode length and every loss term, against wall-clock minutes and iterations."""
+    rows = read_metrics(metrics)
+    if not rows:
+        raise ValueError(f"{metrics} holds no rows")
+    it = [r["iteration"] for r in rows]
+    minutes = [r["seconds"] / 60 for r in rows]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    nel = [r["normalized_episode_length"] for r in rows]
+    axes[0, 0].plot(minutes, nel)
+    axes[0, 0].set_xlabel("wall-clock (min)")
+    axes[0, 1].plot(it, nel)
+    axes[0, 1].set_xlabel("iteration")
+    for ax in axes[0]:
+        ax.set_ylabel("normalised episode length (gym, with noise)")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    for ax, prefix in ((axes[1, 0], "world_model/"), (axes[1, 1], "policy/")):
+        for key in sorted(k for k in rows[0] if k.startswith(prefix)):
+            ax.plot(it, [r[key] for r in rows], label=key[len(prefix):])
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(f"{prefix[:-1].replace('_', ' ')} loss terms (unweighted)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+    fig.suptitle(f"training: {Path(metrics).parent.name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,132 @@
+"""Offscreen pictures of a character: the simulated body, translucent "puppets" of body states
+(the kinematic reference, a world-model prediction), a following camera, a grid floor and a caption.
+
+A puppet is a copy of the character's shapes on free mocap bodies, so it can show any body states
+``[B]`` (positions and rotations) without joint coordinates. Rendering is MuJoCo's offscreen
+renderer (``MUJOCO_GL=egl``, set by the package unless given; ``osmesa`` works too), encoding is imageio with the ffmpeg
+that ``imageio-ffmpeg`` ships (``.mp4``) or Pillow (``.gif``).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from supertrack.character.character import Character
+from supertrack.errors import SupertrackError
+from supertrack.state import BodyState
+
+GHOST_RGBA = (0.35, 0.65, 1.0, 0.35)
+PREDICTION_RGBA = (1.0, 0.45, 0.2, 0.45)
+_GRID = """<texture name="grid" type="2d" builtin="checker" rgb1=".32 .36 .4" rgb2=".26 .3 .34" width="300"
+  height="300" mark="edge" markrgb=".6 .6 .6"/>
+<material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance=".1"/>"""
+
+
+def viz_mjcf(character: Character, puppets: list[tuple[float, float, float, float]]) -> str:
+    """The character's MJCF plus one mocap-body puppet per colour, a grid floor and a skybox."""
+    root = ET.fromstring(character.mjcf)
+    world = root.find("worldbody")
+    bodies = [b for b in world.iter("body")]
+    for k, rgba in enumerate(puppets):
+        for b in bodies:
+            pb = ET.SubElement(world, "body", name=f"puppet{k}_{b.get('name')}", mocap="true")
+            for g in b.findall("geom"):
+                attrs = {a: v for a, v in g.attrib.items() if a not in ("mass", "density")}
+                attrs.update(contype="0", conaffinity="0", rgba=" ".join(str(c) for c in rgba))
+                ET.SubElement(pb, "geom", attrs)
+    asset = root.find("asset")
+    if asset is None:
+        asset = ET.SubElement(root, "asset")
+    for el in ET.fromstring(f"<a>{_GRID}</a>"):
+        asset.append(el)
+    floor = world.find("geom[@name='floor']")
+    if floor is not None:
+        floor.set("material", "grid")
+        floor.attrib.pop("rgba", None)
+    visual = ET.SubElement(root, "visual")
+    ET.SubElement(visual, "global", offwidth="1280", offheight="960")
+    ET.SubElement(visual, "headlight", ambient=".45 .45 .45", diffuse=".5 .5 .5")
+    return ET.tostring(root, encoding="unicode")
+
+
+class Scene:
+    """A renderer for one character and its puppets; ``frame(...)`` returns an RGB image."""
+
+    def __init__(self, character: Character, puppets: int = 1, width: int = 640, height: int = 480,
+                 colours: list[tuple[float, float, float, float]] | None = None):
+        colours = colours or [GHOST_RGBA, PREDICTION_RGBA][:puppets]
+        try:
+            self.model = mujoco.MjModel.from_xml_string(viz_mjcf(character, colours))
+            self.data = mujoco.MjData(self.model)
+            self.renderer = mujoco.Renderer(self.model, height, width)
+        except Exception as e:  # no GL: say what to install
+            raise SupertrackError(f"offscreen rendering failed ({e}); install Mesa's EGL "
+                                  "(apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) or set MUJOCO_GL=osmesa "
+                                  "with libosmesa6") from None
+        self.nb = character.num_bodies
+        self.nq = mujoco.MjModel.from_xml_string(character.mjcf).nq
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self.camera.distance = 3.2
+        self.camera.elevation = -12.0
+        self.camera.azimuth = 120.0
+        self._lookat: np.ndarray | None = None
+
+    def set_puppet(self, k: int, state: BodyState) -> None:
+        """Put puppet ``k`` at body states ``[B]`` (``pos [B, 3]``, ``rot [B, 4]``)."""
+        rows = slice(k * self.nb, (k + 1) * self.nb)
+        self.data.mocap_pos[rows] = state.pos.detach().double().cpu().numpy()
+        self.data.mocap_quat[rows] = state.rot.detach().double().cpu().numpy()
+
+    def frame(self, qpos: np.ndarray | None, caption: str = "", follow: np.ndarray | None = None) -> np.ndarray:
+        """Render the simulated character at ``qpos`` (or hidden far away if None). ``[H, W, 3]`` uint8."""
+        if qpos is None:
+            self.data.qpos[:] = 0.0
+            self.data.qpos[2] = -50.0
+            self.data.qpos[3] = 1.0
+        else:
+            self.data.qpos[: self.nq] = qpos
+        mujoco.mj_kinematics(self.model, self.data)
+        target = follow if follow is not None else self.data.xpos[1]
+        target = np.array([target[0], target[1], 0.9])
+        self._lookat = target if self._lookat is None else 0.9 * self._lookat + 0.1 * target
+        self.camera.lookat[:] = self._lookat
+        self.renderer.update_scene(self.data, self.camera)
+        img = self.renderer.render()
+        return _caption(img, caption) if caption else img
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def _caption(img: np.ndarray, text: str) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(img)
+    draw = ImageDraw.Draw(im)
+    x, y = 10, 8
+    for dx, dy in ((1, 1), (-1, 1), (1, -1), (-1, -1)):
+        draw.text((x + dx, y + dy), text, fill=(0, 0, 0))
+    draw.text((x, y), text, fill=(255, 255, 255))
+    return np.asarray(im)
+
+
+def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> Path:
+    """Encode ``frames`` to ``.mp4`` (H.264 through imageio-ffmpeg) or ``.gif``."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
+    elif path.suffix.lower() == ".mp4":
+        with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=8) as w:
+            for f in frames:
+                w.append_data(f)
+    else:
+        raise SupertrackError(f"{path}: the output must end in .mp4 or .gif")
+    return path

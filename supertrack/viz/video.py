@@ -1,0 +1,109 @@
+"""Videos of a run: the policy tracking a clip, and the world model's open-loop prediction (Fig. 1)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from supertrack.errors import SupertrackError
+from supertrack.eval.run import Run
+from supertrack.math.targets import mask_hinges, pd_targets
+from supertrack.sim.gym import GymShard
+from supertrack.viz.render import GHOST_RGBA, PREDICTION_RGBA, Scene, write_video
+
+VIDEO_FPS = 30.0
+
+
+def _shard(run: Run, clip: str | None, seed: int = 0) -> tuple[GymShard, int]:
+    ref = run.reference
+    shard = GymShard(run.character, ref, replace(run.config.gym, max_frames=0, compile=False), 1, seed=seed)
+    if clip is None:
+        c = 0
+    elif clip in ref.names:
+        c = ref.names.index(clip)
+    else:
+        raise SupertrackError(f"unknown clip {clip!r}; known: {ref.names}")
+    shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))
+    return shard, c
+
+
+def _act(run: Run, shard: GymShard, policy=None):
+    """One deterministic control step; returns the PD targets used."""
+    kin_next, k_rot, k_vel = shard.kinematic(1)
+    pol = policy or run.models.policy
+    with torch.no_grad():
+        o = mask_hinges(pol(shard.sim, kin_next), run.character.hinge_axes[1:], run.character.hinge_mask)
+    t_rot = pd_targets(o.float(), k_rot, run.config.gym.alpha)
+    shard.apply_targets(t_rot, k_vel)
+    shard.physics()
+    shard.t += 1
+    shard.sim = shard.read_state()
+    return t_rot, k_vel
+
+
+def _qpos(shard: GymShard) -> np.ndarray:
+    return shard.state[0, 1 : 1 + shard.layout.nq].copy()
+
+
+def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str | None = None,
+                    width: int = 640, height: int = 480, progress=None) -> Path:
+    """The simulated character following ``clip`` (default: the first) with the reference as a
+    translucent ghost. A non-cyclic clip that ends restarts from its first frame."""
+    shard, c = _shard(run, clip)
+    name = run.reference.names[c]
+    scene = Scene(run.character, 1, width, height, [GHOST_RGBA])
+    fps = run.reference.fps
+    every = max(1, int(round(fps / VIDEO_FPS)))
+    frames = []
+    steps = int(seconds * fps)
+    for i in range(steps):
+        _act(run, shard)
+        if i % every == 0:
+            kin, _, _ = shard.kinematic(0)
+            scene.set_puppet(0, kin[0])
+            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap)"))
+        ref = run.reference
+        if not bool(ref.cyclic[c]) and int(shard.t[0]) >= int(ref.clip_len[c]) - 1:
+            shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))
+        if progress is not None and (i + 1) % int(5 * fps) == 0:
+            progress(f"  {(i + 1) / fps:.0f} s rendered")
+    scene.close()
+    return write_video(frames, out, fps / every)
+
+
+def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup_s: float = 1.0,
+                       width: int = 640, height: int = 480) -> Path:
+    """Fig. 1: from the same start, the real simulation (solid) and the world model's open-loop
+    prediction with the same PD targets (orange), for ``frames_ahead`` frames. ``.png`` gives a
+    strip of four moments; ``.mp4``/``.gif`` a slowed-down video."""
+    shard, c = _shard(run, None, seed=1)
+    for _ in range(int(warmup_s * run.reference.fps)):
+        _act(run, shard)
+    x = shard.sim
+    dt = 1.0 / run.reference.fps
+    sims, preds = [_qpos(shard)], [x[0]]
+    with torch.no_grad():
+        for _ in range(frames_ahead):
+            t_rot, t_vel = _act(run, shard)
+            x = run.models.world_model.step(x, t_rot, t_vel, dt)
+            sims.append(_qpos(shard))
+            preds.append(x[0])
+    scene = Scene(run.character, 1, width, height, [PREDICTION_RGBA])
+    images = []
+    for k, (q, p) in enumerate(zip(sims, preds, strict=True)):
+        scene.set_puppet(0, p)
+        images.append(scene.frame(q, f"frame {k:2d}/{frames_ahead}   solid: simulation   orange: world model",
+                                  follow=p.pos[0].numpy()))
+    scene.close()
+    out = Path(out)
+    if out.suffix.lower() == ".png":
+        from PIL import Image
+
+        picks = [images[i] for i in np.linspace(0, frames_ahead, 4).round().astype(int)]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.concatenate(picks, axis=1)).save(out)
+        return out
+    return write_video(images, out, fps=10.0)
