@@ -1,0 +1,66 @@
+"""Offscreen rendering: frames show something, and the encoded files decode."""
+
+from __future__ import annotations
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+
+from supertrack.character.from_skeleton import build_from_skeleton
+from supertrack.character.kinematics import Kinematics
+from supertrack.character.reference import build_reference
+from supertrack.errors import SupertrackError
+from supertrack.viz.render import Scene, viz_mjcf, write_video
+
+
+@pytest.fixture
+def scene_parts(clip):
+    character = build_from_skeleton(clip.skeleton, "synthetic", [clip])
+    return character, build_reference([clip], character)
+
+
+def test_viz_model_adds_one_mocap_puppet_body_per_body(scene_parts):
+    """The viz MJCF holds the character plus a mocap copy of each of its bodies per puppet colour."""
+    import mujoco
+
+    character, _ = scene_parts
+    m = mujoco.MjModel.from_xml_string(viz_mjcf(character, [(0, 0, 1, 0.3), (1, 0, 0, 0.3)]))
+    assert m.nmocap == 2 * character.num_bodies
+    assert m.nbody - 1 == 3 * character.num_bodies
+
+
+def _frames(character, ref, n: int) -> list[np.ndarray]:
+    kin = Kinematics(character)
+    qpos, _ = kin.joint_coordinates(ref.state[:n, 0].map(torch.Tensor.double), ref.joint_rot[:n].double(),
+                                    ref.joint_vel[:n].double())
+    scene = Scene(character, 1, 160, 120)
+    out = []
+    for f in range(n):
+        scene.set_puppet(0, ref.state[f])
+        out.append(scene.frame(qpos[f].numpy(), f"t = {f / 60:.2f} s"))
+    scene.close()
+    return out
+
+
+def test_frames_are_rgb_and_not_blank(scene_parts):
+    """A rendered frame is [H, W, 3] uint8 and shows more than one colour."""
+    frames = _frames(*scene_parts, 2)
+    assert frames[0].shape == (120, 160, 3) and frames[0].dtype == np.uint8
+    assert frames[0].reshape(-1, 3).std(0).max() > 5
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_video_files_decode_with_every_frame(scene_parts, tmp_path, suffix):
+    """An encoded .mp4 or .gif decodes back to as many frames of the same size."""
+    frames = _frames(*scene_parts, 6)
+    path = write_video(frames, tmp_path / f"clip{suffix}", fps=30)
+    decoded = [f for f in imageio.get_reader(path)]  # iterate: the ffmpeg reader's length is not known
+    assert len(decoded) == 6
+    assert decoded[0].shape[:2] == (120, 160)
+
+
+def test_unknown_video_suffix_is_a_clear_error(tmp_path):
+    """Only .mp4 and .gif are written; anything else is a SupertrackError."""
+    with pytest.raises(SupertrackError, match="mp4 or .gif"):
+        write_video([np.zeros((8, 8, 3), np.uint8)], tmp_path / "x.avi", fps=30)
