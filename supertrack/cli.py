@@ -21,6 +21,18 @@ def _print_json(obj: dict) -> None:
     print(json.dumps(obj), flush=True)
 
 
+def _print_eval(result: dict, as_json: bool) -> None:
+    """The one-line summary of an evaluation, then its JSON with ``--json``."""
+    s = result["survival"]
+    print(f"normalised episode length {result['normalized_episode_length']:.3f} "
+          f"(+-{result['normalized_episode_length_ci95']:.3f}); survival "
+          + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
+          + f"; position error {result['pos_err_w_m']:.3f} m world, {result['pos_err_l_m']:.3f} m local; "
+          f"joint rotation error {result['rot_err_rad']:.3f} rad")
+    if as_json:
+        _print_json(result)
+
+
 # -- data ------------------------------------------------------------------------------------
 def cmd_data_inspect(args: argparse.Namespace) -> None:
     from supertrack.mocap.database import clip_summary, load_database
@@ -151,14 +163,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         if (folder / "metrics.jsonl").exists() and (folder / "metrics.jsonl").stat().st_size:
             result["training_png"] = str(plot_training(folder / "metrics.jsonl", folder / "training.png"))
         print("wrote " + ", ".join(result[k] for k in ("survival_png", "training_png") if k in result))
-    s = result["survival"]
-    print(f"normalised episode length {result['normalized_episode_length']:.3f} "
-          f"(+-{result['normalized_episode_length_ci95']:.3f}); survival "
-          + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
-          + f"; position error {result['pos_err_w_m']:.3f} m world, {result['pos_err_l_m']:.3f} m local; "
-          f"joint rotation error {result['rot_err_rad']:.3f} rad")
-    if args.json:
-        _print_json(result)
+    _print_eval(result, args.json)
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -262,14 +267,7 @@ def cmd_eval_onnx(args: argparse.Namespace) -> None:
           flush=True)
     result = evaluate_onnx(args.policy, args.run, args.episodes, args.max_seconds, args.seed, args.threads,
                            progress=lambda m: print(m, flush=True))
-    s = result["survival"]
-    print(f"normalised episode length {result['normalized_episode_length']:.3f} "
-          f"(+-{result['normalized_episode_length_ci95']:.3f}); survival "
-          + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
-          + f"; position error {result['pos_err_w_m']:.3f} m world, {result['pos_err_l_m']:.3f} m local; "
-          f"joint rotation error {result['rot_err_rad']:.3f} rad")
-    if args.json:
-        _print_json(result)
+    _print_eval(result, args.json)
 
 
 def cmd_bench_inference(args: argparse.Namespace) -> None:

@@ -65,6 +65,23 @@ def synthetic_clip(frames: int = 120, fps: float = 60.0, cyclic: bool = False) -
                 source_fps=fps)
 
 
+@pytest.fixture(scope="session")
+def character():
+    """The character built from the synthetic skeleton."""
+    from supertrack.character.from_skeleton import build_from_skeleton
+
+    clip = synthetic_clip()
+    return build_from_skeleton(clip.skeleton, "syn", [clip])
+
+
+@pytest.fixture(scope="session")
+def reference(character):
+    """The 120-frame synthetic walk on the synthetic character."""
+    from supertrack.character.reference import build_reference
+
+    return build_reference([synthetic_clip()], character)
+
+
 @pytest.fixture
 def skeleton() -> Skeleton:
     return synthetic_skeleton()

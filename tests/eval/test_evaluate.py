@@ -4,31 +4,15 @@ from __future__ import annotations
 
 import math
 
-import pytest
 import torch
-from conftest import synthetic_clip
 
 from supertrack.character.character import Character
-from supertrack.character.from_skeleton import build_from_skeleton
-from supertrack.character.reference import Reference, build_reference
+from supertrack.character.reference import Reference
 from supertrack.eval.evaluate import EPISODE_FRAMES, EvalConfig, evaluate
 from supertrack.learn.features import fit_stats
 from supertrack.learn.networks import NetConfig, Policy
 from supertrack.sim.gym import GymConfig, zero_policy
 from supertrack.state import BodyState
-
-
-@pytest.fixture(scope="module")
-def character() -> Character:
-    """The synthetic character."""
-    clip = synthetic_clip()
-    return build_from_skeleton(clip.skeleton, "syn", [clip])
-
-
-@pytest.fixture(scope="module")
-def reference(character: Character) -> Reference:
-    """The 120-frame synthetic walk."""
-    return build_reference([synthetic_clip()], character)
 
 
 def huge_offsets(sim: BodyState, kin_next: BodyState) -> torch.Tensor:

@@ -14,10 +14,9 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from conftest import SHARED_DATA, synthetic_clip
+from conftest import SHARED_DATA
 
 from supertrack.character.character import Character
-from supertrack.character.from_skeleton import build_from_skeleton
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import Reference, build_reference
 from supertrack.eval.run import Run
@@ -42,19 +41,6 @@ from supertrack.state import BodyState
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "track_with_onnx.py"
-
-
-@pytest.fixture(scope="module")
-def character() -> Character:
-    """The synthetic character (ball joints only)."""
-    clip = synthetic_clip()
-    return build_from_skeleton(clip.skeleton, "syn", [clip])
-
-
-@pytest.fixture(scope="module")
-def reference(character: Character) -> Reference:
-    """The 120-frame synthetic walk on the synthetic character."""
-    return build_reference([synthetic_clip()], character)
 
 
 @pytest.fixture(scope="module")

@@ -7,30 +7,15 @@ from collections.abc import Callable, Iterator
 
 import pytest
 import torch
-from conftest import synthetic_clip
 
 from supertrack.character.character import Character
-from supertrack.character.from_skeleton import build_from_skeleton
-from supertrack.character.reference import Reference, build_reference
+from supertrack.character.reference import Reference
 from supertrack.learn.collector import Collector
 from supertrack.learn.features import fit_stats
 from supertrack.learn.networks import NetConfig, Policy
 from supertrack.sim.gym import Episode, Gym, GymConfig
 
 N = 8  # characters
-
-
-@pytest.fixture(scope="module")
-def character() -> Character:
-    """The synthetic character."""
-    clip = synthetic_clip()
-    return build_from_skeleton(clip.skeleton, "syn", [clip])
-
-
-@pytest.fixture(scope="module")
-def reference(character: Character) -> Reference:
-    """The 120-frame synthetic walk (not cyclic: episodes end at its end)."""
-    return build_reference([synthetic_clip()], character)
 
 
 @pytest.fixture

@@ -9,29 +9,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import synthetic_clip
 
 from supertrack.character.character import Character
-from supertrack.character.from_skeleton import build_from_skeleton
-from supertrack.character.reference import Reference, build_reference
+from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
 from supertrack.learn.config import TrainConfig, load_yaml, preset
 from supertrack.learn.networks import NetConfig
 from supertrack.learn.trainer import Trainer
-
-
-@pytest.fixture(scope="module")
-def character() -> Character:
-    """The synthetic character."""
-    clip = synthetic_clip()
-    return build_from_skeleton(clip.skeleton, "syn", [clip])
-
-
-@pytest.fixture(scope="module")
-def reference(character: Character) -> Reference:
-    """The 120-frame synthetic walk on the synthetic character."""
-    return build_reference([synthetic_clip()], character)
 
 
 @pytest.fixture(autouse=True)

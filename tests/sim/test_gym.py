@@ -9,7 +9,6 @@ import torch
 from conftest import synthetic_clip
 
 from supertrack.character.character import Character
-from supertrack.character.from_skeleton import build_from_skeleton
 from supertrack.character.reference import Reference, build_reference
 from supertrack.math.targets import ALPHA, pd_targets
 from supertrack.sim.gym import Episode, Gym, GymConfig, zero_policy
@@ -17,13 +16,6 @@ from supertrack.state import BodyState
 
 N = 8  # characters
 THREADS = 2
-
-
-@pytest.fixture(scope="module")
-def character() -> Character:
-    """The synthetic character."""
-    clip = synthetic_clip()
-    return build_from_skeleton(clip.skeleton, "syn", [clip])
 
 
 @pytest.fixture(scope="module")
