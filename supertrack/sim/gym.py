@@ -298,8 +298,12 @@ class Gym:
         self.shards = [first] + [GymShard(character, reference, cfg, n, cfg.seed * 1000 + i, first.lift, first.kin,
                                           first.maths) for i, n in enumerate(sizes[1:], start=1)]
         if cfg.compile:
-            for shard in self.shards:  # compile now, in one thread, rather than in the first steps
+            # Compile now, in this thread, not in the first steps (maybe beside other compiling threads).
+            j = character.num_joints
+            for shard in self.shards:
+                n = len(shard.models)
                 shard.read_state()
+                shard.maths.targets(torch.zeros(n, j, 3), shard.kinematic(1)[1], torch.zeros(n, j, 3))
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
 
     @property
