@@ -343,7 +343,8 @@ def test_real_data_dir_all(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_real_folder_spec() -> None:
     """The real motions folder resolves to its 20 clips with the character one level up."""
     source = resolve(str(DEEPMIMIC / "motions"))
-    assert len(source.paths) == 20 and source.character == DEEPMIMIC / "humanoid3d_character.txt"
+    assert len(source.paths) == 20
+    assert source.character.resolve() == (DEEPMIMIC / "humanoid3d_character.txt").resolve()
 
 
 @needs_real
