@@ -159,7 +159,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
         from supertrack.eval.plots import plot_survival, plot_training
 
         folder = Path(args.run)
-        result["survival_png"] = str(plot_survival({f"{name} policy": result}, folder / "survival.png"))
+        png = "survival.png" if name == "trained" else "survival_zero.png"
+        result["survival_png"] = str(plot_survival({f"{name} policy": result}, folder / png))
         if (folder / "metrics.jsonl").exists() and (folder / "metrics.jsonl").stat().st_size:
             result["training_png"] = str(plot_training(folder / "metrics.jsonl", folder / "training.png"))
         print("wrote " + ", ".join(result[k] for k in ("survival_png", "training_png") if k in result))
