@@ -209,8 +209,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     t0 = time.time()
     out = args.out
     print(f"demo: train SuperTrack on {args.data} for {args.minutes:g} minutes (cpu preset; the first run "
-          "fetches the data and compiles the networks, about a minute), then evaluate it and plain PD.\n",
-          flush=True)
+          "fetches the data and compiles the networks, a minute or two), then evaluate it and plain PD, and "
+          "render a video.\n", flush=True)
     if os.path.exists(os.path.join(out, "checkpoint.pt")):
         raise SupertrackError(f"{out} already holds a run: remove it or pass --out")
     cmd_train(argparse.Namespace(data=args.data, preset="cpu", minutes=args.minutes, iterations=None, out=out,
@@ -236,7 +236,9 @@ demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
 What the figures mean: normalised episode length is how much of a 512-frame (8.5 s) episode the
 character lasts before its head is 25 cm off the mocap's; survival S(t) is the fraction of
 characters still up after t seconds; position error is the mean distance between simulated and
-mocap bodies. A few minutes of training on a CPU is a start: see README.md for 30-minute figures.""")
+mocap bodies. Expect the trained figures to sit near plain PD's after a few minutes: on this
+2-core CPU the walk's curve stays at the floor for ~15 minutes and rises steeply after 20; after
+30 minutes (supertrack train --minutes 30) it survived 10 s in 94% of episodes (docs/results.md).""")
 
 
 # -- export: the policy as ONNX, its evaluation and its cost ----------------------------------
@@ -385,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job on the default dataset: train briefly, then evaluate")
     demo.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
-    demo.add_argument("--minutes", type=float, default=5.0, help="training time (default 5)")
+    demo.add_argument("--minutes", type=float, default=8.0, help="training time (default 8)")
     demo.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     demo.set_defaults(fn=cmd_demo)
 
