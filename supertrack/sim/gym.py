@@ -178,7 +178,8 @@ class GymShard:
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
-        self.sim = self.read_state() if self.sim is None else self._merge_state(idx)
+        # Compiled, reading every character's state costs less than reading a few eagerly.
+        self.sim = self.read_state() if self.sim is None or self.cfg.compile else self._merge_state(idx)
         if self._kin_now is None:
             self._kin_now = self.ref.lookup(self.clip, self.t)[0]
         else:
