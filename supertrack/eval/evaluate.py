@@ -25,7 +25,6 @@ from supertrack.character.character import Character
 from supertrack.character.reference import Reference, joint_targets
 from supertrack.learn.features import local
 from supertrack.math.quat import quat_angle
-from supertrack.math.targets import mask_hinges, pd_targets
 from supertrack.sim.gym import GymConfig, GymShard, Policy
 from supertrack.state import BodyState
 
@@ -59,13 +58,8 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     head = character.head
     with torch.no_grad():
         for f in range(frames):
-            kin_next, k_rot, k_vel = shard.kinematic(1)
-            offsets = mask_hinges(policy(shard.sim, kin_next), character.hinge_axes[1:], character.hinge_mask)
-            shard.apply_targets(pd_targets(offsets.float(), k_rot, gym_cfg.alpha), k_vel)
-            shard.physics()
-            shard.t += 1
-            sim = shard.read_state()
-            shard.sim = sim
+            kin_next, _, _ = shard.control(policy)
+            sim = shard.advance()
             age += alive.long()
             fell = ((sim.pos[:, head, 2] - kin_next.pos[:, head, 2]).abs() > gym_cfg.fall_height) & (
                 age >= gym_cfg.min_frames)

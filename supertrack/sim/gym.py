@@ -209,23 +209,33 @@ class GymShard:
     @torch.no_grad()
     def step(self, policy: Policy = zero_policy) -> list[Episode]:
         """One control step for every character; returns the episodes that finished."""
-        sim = self.sim
-        kin_now = self._kin_now
-        kin_next, k_rot, k_vel = self.kinematic(1)
-        target_rot, target_vel, springs, dof_vel = self.maths.targets(policy(sim, kin_next), k_rot, k_vel)
-        self._set_springs(springs, dof_vel)
+        sim, kin_now = self.sim, self._kin_now
+        kin_next, target_rot, target_vel = self.control(policy)
         self._record(sim, kin_now, target_rot, target_vel)
-        self.physics()
-        self.t += 1
-        self.sim = self.read_state()
+        self.advance()
         self._kin_now = kin_next
         return self._finish(kin_next)
 
-    def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
-        """Joint spring rest positions <- target rotations; ``qfrc_applied`` <- kd * target velocity.
+    def control(self, policy: Policy) -> tuple[BodyState, Tensor, Tensor]:
+        """Ask ``policy`` for offsets and set the PD targets they give (and the target velocities).
 
-        ``target_rot [N, J, 4]`` (body frame of each joint), ``target_vel [N, J, 3]`` (child frame).
+        Returns ``(K_next [N, B], target_rot [N, J, 4], target_vel [N, J, 3])``.
         """
+        kin_next, k_rot, k_vel = self.kinematic(1)
+        target_rot, target_vel, springs, dof_vel = self.maths.targets(policy(self.sim, kin_next), k_rot, k_vel)
+        self._set_springs(springs, dof_vel)
+        return kin_next, target_rot, target_vel
+
+    def advance(self) -> BodyState:
+        """Step the physics through one control step and read the new state ``S [N, B]``."""
+        self.physics()
+        self.t += 1
+        self.sim = self.read_state()
+        return self.sim
+
+    def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
+        """Set given PD targets: ``target_rot [N, J, 4]`` (each joint in its parent body's frame),
+        ``target_vel [N, J, 3]`` (child frame)."""
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
         self._set_springs(springs, dof_vel)
 

@@ -10,7 +10,6 @@ import torch
 
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
-from supertrack.math.targets import mask_hinges, pd_targets
 from supertrack.sim.gym import GymShard
 from supertrack.viz.render import GHOST_RGBA, PREDICTION_RGBA, Scene, write_video
 
@@ -32,16 +31,10 @@ def _shard(run: Run, clip: str | None, seed: int = 0) -> tuple[GymShard, int]:
 
 def _act(run: Run, shard: GymShard, policy=None):
     """One deterministic control step; returns the PD targets used."""
-    kin_next, k_rot, k_vel = shard.kinematic(1)
-    pol = policy or run.models.policy
     with torch.no_grad():
-        o = mask_hinges(pol(shard.sim, kin_next), run.character.hinge_axes[1:], run.character.hinge_mask)
-    t_rot = pd_targets(o.float(), k_rot, run.config.gym.alpha)
-    shard.apply_targets(t_rot, k_vel)
-    shard.physics()
-    shard.t += 1
-    shard.sim = shard.read_state()
-    return t_rot, k_vel
+        _, t_rot, t_vel = shard.control(policy or run.models.policy)
+    shard.advance()
+    return t_rot, t_vel
 
 
 def _qpos(shard: GymShard) -> np.ndarray:
