@@ -52,6 +52,20 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     every = max(1, int(round(fps / VIDEO_FPS)))
     frames = []
     steps = int(seconds * fps)
+    try:
+        _track(run, shard, scene, c, name, steps, every, frames, progress)
+    except KeyboardInterrupt:  # keep what was rendered
+        if progress is not None:
+            progress(f"  interrupted: writing the {len(frames)} frames rendered so far")
+    scene.close()
+    if not frames:
+        raise SupertrackError("nothing was rendered")
+    return write_video(frames, out, fps / every)
+
+
+def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: int, every: int,
+           frames: list, progress) -> None:
+    fps = run.reference.fps
     for i in range(steps):
         _act(run, shard)
         if i % every == 0:
@@ -63,8 +77,6 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
             shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))
         if progress is not None and (i + 1) % int(5 * fps) == 0:
             progress(f"  {(i + 1) / fps:.0f} s rendered")
-    scene.close()
-    return write_video(frames, out, fps / every)
 
 
 def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup_s: float = 1.0,
