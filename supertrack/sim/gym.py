@@ -128,7 +128,7 @@ class GymShard:
         self._out = np.zeros((n, self.cfg.substeps, self.nstate))
         self._sensor = np.zeros((n, self.cfg.substeps, 0))
         self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
-        self._kd_dof = self._dof_damping(base)
+        self._kd_dof = np.asarray(base.dof_damping, dtype=np.float64).copy()  # kd per dof
         self.gen = torch.Generator().manual_seed(seed)
         self.lift = _reference_lift(base, self.kin, reference) if lift is None else lift
         self.clip = torch.zeros(n, dtype=torch.long)
@@ -145,10 +145,6 @@ class GymShard:
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
-    def _dof_damping(self, model: mujoco.MjModel) -> np.ndarray:
-        return np.asarray(model.dof_damping, dtype=np.float64).copy()
-
-    # -- episodes ----------------------------------------------------------------------------
     def sample_starts(self, count: int) -> tuple[Tensor, Tensor]:
         """Random ``(clip, frame)`` starts, clips drawn by weight, frames uniform. ``[count]`` each."""
         ref = self.ref
