@@ -291,6 +291,88 @@ def cmd_bench_inference(args: argparse.Namespace) -> None:
         _print_json(result)
 
 
+# -- PPO baseline and the comparison ---------------------------------------------------------
+def cmd_baseline_ppo(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    import yaml
+
+    from supertrack.baseline.config import PPOConfig, from_dict
+    from supertrack.baseline.ppo import PPOTrainer
+    from supertrack.character.reference import build_reference
+    from supertrack.character.registry import get_character
+    from supertrack.learn.config import apply_overrides
+    from supertrack.mocap.database import load_database
+
+    out = Path(args.out)
+    if args.resume:
+        if not (out / "config.yaml").exists():
+            raise SupertrackError(f"--resume: {out} holds no run (no config.yaml)")
+        cfg = from_dict(yaml.safe_load((out / "config.yaml").read_text()))
+    else:
+        if (out / "checkpoint.pt").exists():
+            raise SupertrackError(f"{out} already holds a run: pass --resume to continue it, or another --out")
+        cfg = PPOConfig(data=[args.data], seed=args.seed)
+        cfg.gym.seed = args.seed
+    try:
+        apply_overrides(cfg, args.set or [])
+    except ValueError as e:
+        raise SupertrackError(str(e)) from None
+    if args.minutes is None and args.iterations is None:
+        raise SupertrackError("give a budget: --minutes M or --iterations N")
+    db = load_database(cfg.data)
+    char = get_character(cfg.character, db)
+    ref = build_reference(db.clips, char, db.weights)
+    print(f"baseline ppo: {char.name} on {', '.join(ref.names)} ({ref.num_frames} frames), "
+          f"{cfg.gym.characters} characters x {cfg.steps_per_update} steps an update; run folder {out}", flush=True)
+    trainer = PPOTrainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
+    result = trainer.run(minutes=args.minutes, iterations=args.iterations)
+    print(f"done: {result['iterations']} iterations, {result['samples']:,} samples; checkpoint in {out}")
+    if args.json:
+        _print_json(result)
+
+
+def cmd_bench_compare(args: argparse.Namespace) -> None:
+    from supertrack.bench.compare import compare
+
+    out = args.out or f"runs/compare_{args.data.replace(':', '_').replace('/', '_')}_{args.minutes:g}min"
+    print(f"bench compare: SuperTrack and PPO on {args.data}, {args.minutes:g} min each; folder {out}", flush=True)
+    result = compare(args.data, args.minutes, args.seed, out, args.episodes, args.max_seconds,
+                     progress=lambda m: print(m, flush=True))
+    r = result["ratio_supertrack_over_ppo"]
+    print("SuperTrack / PPO: " + ", ".join(f"{k} {v:.3g}" if v is not None else f"{k} n/a" for k, v in r.items())
+          + f"; plot {result['compare_png']}")
+    if args.json:
+        _print_json(result)
+
+
+def _add_baseline_parsers(sub, bench) -> None:
+    """``baseline ppo`` and ``bench compare``."""
+    base = sub.add_parser("baseline", help="baselines on the same gym").add_subparsers(
+        dest="baseline_command", required=True)
+    pp = base.add_parser("ppo", help="PPO (rsl_rl) with the paper's Table 3 settings; a run folder like train's")
+    pp.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
+    pp.add_argument("--minutes", type=float, default=None, help="wall-clock budget of this call")
+    pp.add_argument("--iterations", type=int, default=None, help="PPO updates (8,192 samples each) of this call")
+    pp.add_argument("--out", default="runs/ppo", help="run folder (default runs/ppo)")
+    pp.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    pp.add_argument("--seed", type=int, default=0, help="random seed")
+    pp.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a setting, e.g. --set policy.lr=3e-4 --set gym.characters=128")
+    pp.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    pp.set_defaults(fn=cmd_baseline_ppo)
+
+    bc = bench.add_parser("compare", help="SuperTrack and PPO, same budget each, evaluated alike; compare.png")
+    bc.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
+    bc.add_argument("--minutes", type=float, default=30.0, help="training time of each method (default 30)")
+    bc.add_argument("--seed", type=int, default=0, help="seed of both trainings and both evaluations")
+    bc.add_argument("--episodes", type=int, default=64, help="evaluation episodes (default 64)")
+    bc.add_argument("--max-seconds", type=float, default=60.0, help="evaluation horizon (default 60)")
+    bc.add_argument("--out", default=None, help="folder (default runs/compare_<data>_<minutes>min)")
+    bc.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bc.set_defaults(fn=cmd_bench_compare)
+
+
 def _add_export_parsers(sub, bench) -> None:
     """``export``, ``eval-onnx`` and ``bench inference``."""
     ex = sub.add_parser("export", help="the trained policy as one ONNX file (+ JSON sidecar, reference, MJCF)")
@@ -392,6 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(fn=cmd_demo)
 
     _add_export_parsers(sub, bench)
+    _add_baseline_parsers(sub, bench)
     return p
 
 

@@ -21,6 +21,7 @@ HORIZONS = (8, 32)
 
 def bench_world_model(run: Run, windows: int = 512, seed: int = 12345, progress=print) -> dict:
     cfg = run.config
+    world_model = run.world_model()
     gym = Gym(run.character, run.reference, GymConfig(**{**cfg.gym.__dict__, "seed": seed, "compile": False}))
     collector = Collector(gym, run.models.policy, cfg.policy.sigma, seed=seed)
     buffer = Buffer(100_000, run.character.num_bodies, run.character.num_joints, seed=seed)
@@ -37,7 +38,7 @@ def bench_world_model(run: Run, windows: int = 512, seed: int = 12345, progress=
         dt = 1.0 / run.reference.fps
         errs, const = {}, {}
         for i in range(horizon):
-            x = run.models.world_model.step(x, win.target_rot[:, i], win.target_vel[:, i], dt)
+            x = world_model.step(x, win.target_rot[:, i], win.target_vel[:, i], dt)
             k = i + 1
             if k in HORIZONS:
                 true = win.sim[:, k]

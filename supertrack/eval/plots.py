@@ -55,15 +55,48 @@ def plot_training(metrics: str | Path, path: str | Path) -> Path:
         ax.set_ylabel("normalised episode length (gym, with noise)")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-    for ax, prefix in ((axes[1, 0], "world_model/"), (axes[1, 1], "policy/")):
-        for key in sorted(k for k in rows[0] if k.startswith(prefix)):
+    # One panel per group of logged terms ("world_model/", "policy/"; a PPO run's "ppo/").
+    groups = sorted({k.split("/")[0] for k in rows[0] if "/" in k}, key=lambda g: (g != "world_model", g))
+    for ax in axes[1, len(groups):]:
+        ax.axis("off")
+    for ax, group in zip(axes[1], groups, strict=False):
+        prefix = group + "/"
+        keys = sorted(k for k in rows[0] if k.startswith(prefix))
+        for key in keys:
             ax.plot(it, [r[key] for r in rows], label=key[len(prefix):])
-        ax.set_yscale("log")
+        if all(r[k] > 0 for r in rows for k in keys):
+            ax.set_yscale("log")
         ax.set_xlabel("iteration")
-        ax.set_ylabel(f"{prefix[:-1].replace('_', ' ')} loss terms (unweighted)")
+        ax.set_ylabel(f"{group.replace('_', ' ')} loss terms (unweighted)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=2)
     fig.suptitle(f"training: {Path(metrics).parent.name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_compare(runs: dict[str, tuple[str | Path, dict]], path: str | Path, title: str) -> Path:
+    """``{label: (metrics.jsonl, eval result)}``: normalised episode length of each run's gym
+    episodes against wall-clock time, with its final evaluation (deterministic policy, 95%
+    interval) as a point at the end."""
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for i, (label, (metrics, ev)) in enumerate(runs.items()):
+        color = f"C{i}"
+        rows = read_metrics(metrics)
+        minutes = [r["seconds"] / 60 for r in rows]
+        ax.plot(minutes, [r["normalized_episode_length"] for r in rows], color=color,
+                label=f"{label}: training episodes (with exploration noise)")
+        ax.errorbar([minutes[-1] if minutes else 0.0], [ev["normalized_episode_length"]],
+                    yerr=[ev["normalized_episode_length_ci95"]], fmt="o", color=color, capsize=4,
+                    label=f"{label}: evaluation {ev['normalized_episode_length']:.3f}")
+    ax.set_xlabel("wall-clock training time (min)")
+    ax.set_ylabel("normalised episode length")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

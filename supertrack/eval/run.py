@@ -5,27 +5,40 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
+
+from supertrack.baseline import config as ppo_config
+from supertrack.baseline.config import PPOConfig
+from supertrack.baseline.ppo import build_policy
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference, build_reference
 from supertrack.character.registry import get_character
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
-from supertrack.learn.config import TrainConfig, load_yaml
+from supertrack.learn.config import TrainConfig, from_dict
 from supertrack.learn.trainer import Models, build_models, empty_stats
 from supertrack.mocap.database import load_database
 
 
 @dataclass
 class Run:
-    """A trained run, ready to evaluate."""
+    """A trained run, ready to evaluate: SuperTrack's (``algorithm`` "supertrack") or the PPO
+    baseline's ("ppo", which has no world model)."""
 
     path: Path
-    config: TrainConfig
+    config: TrainConfig | PPOConfig
     character: Character
     reference: Reference
     models: Models
     iteration: int
     samples: int
+    algorithm: str = "supertrack"
+
+    def world_model(self):
+        """The trained world model; a clear error for a PPO run."""
+        if self.models.world_model is None:
+            raise SupertrackError(f"{self.path} is a {self.algorithm} run: it has no world model")
+        return self.models.world_model
 
 
 def open_run(path: str | Path, data: str | list[str] | None = None) -> Run:
@@ -33,7 +46,8 @@ def open_run(path: str | Path, data: str | list[str] | None = None) -> Run:
     path = Path(path)
     if not (path / "config.yaml").exists() or not (path / checkpoint.CHECKPOINT).exists():
         raise SupertrackError(f"{path} is not a run folder (needs config.yaml and {checkpoint.CHECKPOINT})")
-    cfg = load_yaml(path / "config.yaml")
+    raw = yaml.safe_load((path / "config.yaml").read_text())
+    cfg = ppo_config.from_dict(raw) if ppo_config.is_ppo(raw) else from_dict(raw)
     train_db = load_database(cfg.data)
     character = get_character(cfg.character, train_db)
     if data is not None:
@@ -44,9 +58,14 @@ def open_run(path: str | Path, data: str | list[str] | None = None) -> Run:
         db = train_db
     reference = build_reference(db.clips, character, db.weights)
     state = checkpoint.load(path / checkpoint.CHECKPOINT)
-    models = build_models(cfg, character, empty_stats(character))
-    models.world_model.load_state_dict(state["world_model"])
+    if isinstance(cfg, PPOConfig):
+        models = Models(None, build_policy(cfg, character, empty_stats(character).state))
+        algorithm = "ppo"
+    else:
+        models = build_models(cfg, character, empty_stats(character))
+        models.world_model.load_state_dict(state["world_model"])
+        models.world_model.eval()
+        algorithm = "supertrack"
     models.policy.load_state_dict(state["policy"])
-    models.world_model.eval()
     models.policy.eval()
-    return Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]))
+    return Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]), algorithm)

@@ -82,8 +82,12 @@ class Policy(nn.Module):
         self.register_buffer("hinge_mask", hinge_mask.clone())
         self.net = mlp(2 * (16 * bodies + 3), 3 * joints, cfg)
 
+    def features(self, sim: BodyState, kin_next: BodyState) -> Tensor:
+        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)``."""
+        return torch.cat((self.state_norm(local(sim).flat()), self.state_norm(local(kin_next).flat())), dim=-1)
+
     def forward(self, sim: BodyState, kin_next: BodyState) -> Tensor:
-        inp = torch.cat((self.state_norm(local(sim).flat()), self.state_norm(local(kin_next).flat())), dim=-1)
+        inp = self.features(sim, kin_next)
         o = self.net(inp).reshape(*inp.shape[:-1], self.joints, 3)
         return mask_hinges(o, self.hinge_axes, self.hinge_mask)
 

@@ -31,9 +31,9 @@ from supertrack.sim.gym import Gym
 
 @dataclass
 class Models:
-    """The two networks of a run (normalisers inside them)."""
+    """The two networks of a run (normalisers inside them); a PPO run has no world model."""
 
-    world_model: WorldModel
+    world_model: WorldModel | None
     policy: Policy
 
 

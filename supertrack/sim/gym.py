@@ -133,6 +133,7 @@ class GymShard:
         self.lift = _reference_lift(base, self.kin, reference) if lift is None else lift
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
+        self.done = self.fell = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
         self.sim: BodyState | None = None
         self._kin_now: BodyState | None = None  # the reference at each character's current frame
         cap = (self.cfg.max_frames or 512) + 1
@@ -203,13 +204,20 @@ class GymShard:
         return self.ref.lookup(self.clip, self.t + offset)
 
     @torch.no_grad()
-    def step(self, policy: Policy = zero_policy) -> list[Episode]:
-        """One control step for every character; returns the episodes that finished."""
+    def step(self, policy: Policy = zero_policy,
+             after_physics: Callable[[BodyState, BodyState], None] | None = None) -> list[Episode]:
+        """One control step for every character; returns the episodes that finished.
+
+        ``after_physics(S_{t+1}, K_{t+1})``, if given, sees the new states before finished
+        characters are reset (a reward, say); ``done``/``fell``/``timed_out`` then say who ended.
+        """
         sim, kin_now = self.sim, self._kin_now
         kin_next, target_rot, target_vel = self.control(policy)
         self._record(sim, kin_now, target_rot, target_vel)
         self.advance()
         self._kin_now = kin_next
+        if after_physics is not None:
+            after_physics(self.sim, kin_next)
         return self._finish(kin_next)
 
     def control(self, policy: Policy) -> tuple[BodyState, Tensor, Tensor]:
@@ -268,7 +276,10 @@ class GymShard:
         ref = self.ref
         clip_end = ~ref.cyclic[self.clip] & (self.t >= ref.clip_len[self.clip] - 1)
         capped = (s.length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fell)
-        done = fell | clip_end | capped | ~torch.isfinite(self.sim.pos).all(-1).all(-1)
+        diverged = ~torch.isfinite(self.sim.pos).all(-1).all(-1)
+        done = fell | clip_end | capped | diverged
+        # Who ended this step: ``fell`` (or diverged) is a failure, ``timed_out`` the clip or cap.
+        self.done, self.fell, self.timed_out = done, fell | diverged, (clip_end | capped) & ~(fell | diverged)
         idx = torch.nonzero(done).flatten()
         episodes = []
         for i in idx.tolist():

@@ -84,6 +84,7 @@ def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup
     """Fig. 1: from the same start, the real simulation (solid) and the world model's open-loop
     prediction with the same PD targets (orange), for ``frames_ahead`` frames. ``.png`` gives a
     strip of four moments; ``.mp4``/``.gif`` a slowed-down video."""
+    world_model = run.world_model()
     shard, c = _shard(run, None, seed=1)
     for _ in range(int(warmup_s * run.reference.fps)):
         _act(run, shard)
@@ -93,7 +94,7 @@ def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup
     with torch.no_grad():
         for _ in range(frames_ahead):
             t_rot, t_vel = _act(run, shard)
-            x = run.models.world_model.step(x, t_rot, t_vel, dt)
+            x = world_model.step(x, t_rot, t_vel, dt)
             sims.append(_qpos(shard))
             preds.append(x[0])
     scene = Scene(run.character, 1, width, height, [PREDICTION_RGBA])

@@ -1,0 +1,98 @@
+"""Settings of the PPO baseline (paper Table 3), saved as ``config.yaml`` in each PPO run."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from supertrack.learn.networks import NetConfig
+from supertrack.math.targets import ALPHA
+from supertrack.sim.gym import GymConfig
+
+
+@dataclass
+class ActorConfig:
+    """The policy: offsets from ``[Local(S), Local(K_next)]``, as SuperTrack's."""
+
+    net: NetConfig = field(default_factory=lambda: NetConfig(2, 256))
+    lr: float = 1e-4  # Adam
+    noise: float = 0.2  # fixed standard deviation of the Gaussian over offsets
+
+
+@dataclass
+class CriticConfig:
+    net: NetConfig = field(default_factory=lambda: NetConfig(2, 256))
+    lr: float = 1e-3  # Adam
+
+
+@dataclass
+class PPOConfig:
+    """Everything a PPO run needs. Table 3 where it speaks; rsl_rl's defaults where it does not
+    (epochs, clip range, value-loss coefficient, gradient clip)."""
+
+    algorithm: str = "ppo"
+    data: list[str] = field(default_factory=lambda: ["deepmimic:walk"])
+    character: str = "auto"
+    # 256 characters x 32 steps = one update's 8,192 samples; two shards keep both cores busy while
+    # collecting (PPO collects and learns in turn, so the learner does not need a core of its own).
+    gym: GymConfig = field(default_factory=lambda: GymConfig(characters=256, threads=2, compile=True,
+                                                             alpha=ALPHA))
+    policy: ActorConfig = field(default_factory=ActorConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    gamma: float = 0.99
+    lam: float = 0.95  # GAE lambda
+    samples_per_update: int = 8192
+    batch: int = 512  # minibatch
+    epochs: int = 5  # passes over each update's samples (rsl_rl's default; Table 3 does not say)
+    clip: float = 0.2  # PPO ratio clip (rsl_rl's default)
+    value_loss_coef: float = 1.0
+    max_grad_norm: float = 1.0
+    calibration_steps: int = 60  # zero-policy control steps whose errors set the reward weights
+    threads: int = 2  # torch threads for the networks
+    seed: int = 0
+    log_every_s: float = 10.0
+    checkpoint_every_s: float = 60.0
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.samples_per_update // self.gym.characters
+
+    @property
+    def minibatches(self) -> int:
+        return self.samples_per_update // self.batch
+
+    def validate(self) -> None:
+        if self.samples_per_update % self.gym.characters:
+            raise ValueError(f"samples_per_update ({self.samples_per_update}) must be a multiple of "
+                             f"gym.characters ({self.gym.characters})")
+        if self.samples_per_update % self.batch:
+            raise ValueError(f"samples_per_update ({self.samples_per_update}) must be a multiple of "
+                             f"batch ({self.batch})")
+
+
+def to_dict(cfg: PPOConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> PPOConfig:
+    """Inverse of :func:`to_dict` (unknown keys are an error)."""
+    pol, cri, gym = d["policy"], d["critic"], d["gym"]
+    rest = {k: v for k, v in d.items() if k not in ("policy", "critic", "gym")}
+    return PPOConfig(
+        gym=GymConfig(**gym),
+        policy=ActorConfig(**{**pol, "net": NetConfig(**pol["net"])}),
+        critic=CriticConfig(**{**cri, "net": NetConfig(**cri["net"])}),
+        **rest,
+    )
+
+
+def save_yaml(cfg: PPOConfig, path: Path) -> None:
+    path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def is_ppo(d: dict) -> bool:
+    """Whether a loaded ``config.yaml`` is a PPO run's."""
+    return d.get("algorithm") == "ppo"

@@ -1,0 +1,223 @@
+"""PPO on the SuperTrack gym with rsl_rl's PPO (its update, GAE, storage and Gaussian policy).
+
+Our loop drives it by wall-clock budget: collect ``steps_per_update`` steps of every character
+(8,192 samples), compute returns, update, log, checkpoint. The actor is rsl_rl's 2 x 256 ELU MLP
+with a fixed standard deviation of 0.2; its mean is copied into a SuperTrack :class:`Policy` for the
+checkpoint, so ``eval``, ``render`` and ``export`` take a PPO run like any other.
+
+A run folder holds ``config.yaml`` (``algorithm: ppo``), ``character.xml``, ``metrics.jsonl`` (the
+same keys as a SuperTrack run: ``seconds``, ``normalized_episode_length`` of the gym's episodes,
+with the policy's exploration noise), TensorBoard logs under ``tb/`` and ``checkpoint.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from rsl_rl.algorithms import PPO
+from rsl_rl.models import MLPModel
+from rsl_rl.modules.distribution import GaussianDistribution
+from rsl_rl.storage import RolloutStorage
+
+from supertrack.baseline.config import PPOConfig, save_yaml, to_dict
+from supertrack.baseline.env import TrackingEnv
+from supertrack.baseline.reward import reward_scale
+from supertrack.character.character import Character
+from supertrack.character.reference import Reference
+from supertrack.errors import SupertrackError
+from supertrack.learn import checkpoint
+from supertrack.learn.features import Normalizer, fit_stats
+from supertrack.learn.networks import Policy
+from supertrack.learn.trainer import _tensorboard
+from supertrack.sim.gym import Gym
+
+OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
+
+
+def build_policy(cfg: PPOConfig, character: Character, state_norm: Normalizer) -> Policy:
+    """The deterministic policy (the actor's mean) in SuperTrack's form."""
+    return Policy(character.num_bodies, character.num_joints, cfg.policy.net, state_norm,
+                  character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha)
+
+
+def build_ppo(cfg: PPOConfig, env: TrackingEnv) -> PPO:
+    """rsl_rl's actor, critic, storage and PPO with Table 3's settings.
+
+    rsl_rl has one Adam over both networks; it is replaced by one with a learning rate per network
+    (1e-4 policy, 1e-3 critic), and the learning-rate schedule is fixed so it stays so.
+    """
+    obs = env.get_observations()
+    actor = MLPModel(obs, OBS_GROUPS, "actor", env.num_actions,
+                     hidden_dims=[cfg.policy.net.units] * cfg.policy.net.layers, activation="elu",
+                     distribution_cfg={"class_name": GaussianDistribution, "init_std": cfg.policy.noise,
+                                       "learn_std": False})
+    # The first policy is plain PD towards the mocap, as with Stable-Baselines3's default
+    # initialisation of a PPO policy's last layer (gain 0.01); rsl_rl's default starts at offsets of
+    # ~0.9 (about 50 degrees a joint), from which the character falls at once.
+    with torch.no_grad():
+        actor.mlp.output_layer.weight.mul_(0.01)
+        actor.mlp.output_layer.bias.zero_()
+    critic = MLPModel(obs, OBS_GROUPS, "critic", 1,
+                      hidden_dims=[cfg.critic.net.units] * cfg.critic.net.layers, activation="elu")
+    storage = RolloutStorage("rl", env.num_envs, cfg.steps_per_update, obs, [env.num_actions], "cpu")
+    alg = PPO(actor, critic, storage, num_learning_epochs=cfg.epochs, num_mini_batches=cfg.minibatches,
+              clip_param=cfg.clip, gamma=cfg.gamma, lam=cfg.lam, value_loss_coef=cfg.value_loss_coef,
+              entropy_coef=0.0, learning_rate=cfg.policy.lr, max_grad_norm=cfg.max_grad_norm,
+              schedule="fixed", device="cpu")
+    alg.optimizer = torch.optim.Adam([
+        {"params": [p for p in actor.parameters() if p.requires_grad], "lr": cfg.policy.lr},
+        {"params": list(critic.parameters()), "lr": cfg.critic.lr},
+    ])
+    return alg
+
+
+def copy_actor_into(policy: Policy, actor: MLPModel) -> Policy:
+    """The actor's MLP (Linear/ELU layers, same indices as :func:`~supertrack.learn.networks.mlp`)
+    into ``policy.net``."""
+    policy.net.load_state_dict(actor.mlp.state_dict())
+    return policy
+
+
+class PPOTrainer:
+    """Owns the loop; see the module docstring."""
+
+    def __init__(self, cfg: PPOConfig, character: Character, reference: Reference, out: Path,
+                 resume: bool = False, progress=print):
+        try:
+            cfg.validate()
+        except ValueError as e:
+            raise SupertrackError(str(e)) from None
+        self.cfg = cfg
+        self.character = character
+        self.out = Path(out)
+        self.progress = progress
+        torch.manual_seed(cfg.seed)
+        torch.set_num_threads(max(1, cfg.threads))
+        ckpt_path = self.out / checkpoint.CHECKPOINT
+        state = checkpoint.load(ckpt_path) if resume and ckpt_path.exists() else None
+        if resume and state is None:
+            raise SupertrackError(f"--resume: no checkpoint in {self.out}")
+        stats = fit_stats(reference, character)
+        self.policy = build_policy(cfg, character, stats.state)
+        self.gym = Gym(character, reference, cfg.gym)
+        self.env = TrackingEnv(self.gym, self.policy, state["reward_weights"] if state else None,
+                               reward_scale(cfg.gamma))
+        self.alg = build_ppo(cfg, self.env)
+        self.iteration, self.samples_before, self.seconds_before = 0, 0, 0.0
+        if state:
+            self.policy.load_state_dict(state["policy"])
+            self.alg.load(state["rsl_rl"], None, strict=True)
+            self.iteration = int(state["iteration"])
+            self.samples_before = int(state["samples"])
+            self.seconds_before = float(state["seconds"])
+            torch.set_rng_state(state["torch_rng"])
+        self.out.mkdir(parents=True, exist_ok=True)
+        save_yaml(cfg, self.out / "config.yaml")
+        (self.out / "character.xml").write_text(character.mjcf)
+        self.writer = _tensorboard(self.out / "tb")
+        self.metrics = open(self.out / "metrics.jsonl", "a")
+
+    @property
+    def samples(self) -> int:
+        return self.samples_before + self.env.samples
+
+    @property
+    def seconds(self) -> float:
+        return self.seconds_before + (time.time() - self._t0 if hasattr(self, "_t0") else 0.0)
+
+    def state_dict(self) -> dict:
+        copy_actor_into(self.policy, self.alg.get_policy())
+        return {
+            "algorithm": "ppo",
+            "config": to_dict(self.cfg),
+            "character": self.character.name,
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "seconds": self.seconds,
+            "policy": self.policy.state_dict(),
+            "rsl_rl": self.alg.save(),
+            "reward_weights": self.env.weights,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def save(self) -> None:
+        if not checkpoint.all_finite(self.alg.get_policy()):
+            self.progress("not writing a checkpoint: the policy holds non-finite values")
+            return
+        checkpoint.save_atomic(self.state_dict(), self.out / checkpoint.CHECKPOINT)
+
+    def iterate(self, obs):
+        """One PPO iteration: a rollout of ``steps_per_update`` steps, returns, update."""
+        alg = self.alg
+        with torch.inference_mode():
+            reward_sum = 0.0
+            for _ in range(self.cfg.steps_per_update):
+                actions = alg.act(obs)
+                obs, rewards, dones, extras = self.env.step(actions)
+                alg.process_env_step(obs, rewards, dones, extras)
+                reward_sum += float(rewards.mean())
+            alg.compute_returns(obs)
+        losses, _ = alg.update()
+        self.iteration += 1
+        return obs, {f"ppo/{k}": float(v) for k, v in losses.items()} | {
+            "ppo/reward": reward_sum / self.cfg.steps_per_update}
+
+    def run(self, minutes: float | None = None, iterations: int | None = None) -> dict:
+        """Train until the time or iteration budget (of this call) is spent, or Ctrl-C."""
+        cfg = self.cfg
+        self._t0 = time.time()
+        deadline = self._t0 + 60.0 * minutes if minutes else math.inf
+        stop_at = self.iteration + iterations if iterations else None
+        if self.env.weights is None:
+            w = self.env.calibrate(cfg.calibration_steps)
+            self.progress("reward weights from the zero policy: " + " ".join(f"{k}={v:.3g}" for k, v in w.items()))
+        obs = self.env.get_observations()
+        self.alg.train_mode()
+        last_log = last_ckpt = time.time()
+        it0, logged = self.iteration, {}
+        try:
+            while time.time() < deadline and (stop_at is None or self.iteration < stop_at):
+                obs, logged = self.iterate(obs)
+                if not all(math.isfinite(v) for v in logged.values()):
+                    raise SupertrackError(f"iteration {self.iteration}: non-finite PPO losses {logged}; the last "
+                                          f"good checkpoint is in {self.out}")
+                now = time.time()
+                if now - last_log >= cfg.log_every_s:
+                    self._log(logged, it0, deadline, stop_at)
+                    last_log = now
+                if now - last_ckpt >= cfg.checkpoint_every_s:
+                    self.save()
+                    last_ckpt = now
+        except KeyboardInterrupt:
+            self.progress("interrupted: saving the checkpoint")
+        finally:
+            self.gym.close()
+            if logged:
+                self._log(logged, it0, deadline, stop_at)
+            self.save()
+            self.metrics.close()
+            if self.writer is not None:
+                self.writer.close()
+        return {"iterations": self.iteration, "samples": self.samples,
+                "normalized_episode_length": self.env.normalized_episode_length, **logged}
+
+    def _log(self, terms: dict, it0: int, deadline: float, stop_at: int | None) -> None:
+        elapsed = time.time() - self._t0
+        its = (self.iteration - it0) / max(elapsed, 1e-9)
+        remain = deadline - time.time() if deadline < math.inf else (stop_at - self.iteration) / max(its, 1e-9)
+        nel = self.env.normalized_episode_length
+        row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
+               "normalized_episode_length": nel, "iterations_per_s": its, **terms}
+        self.metrics.write(json.dumps(row) + "\n")
+        self.metrics.flush()
+        if self.writer is not None:
+            for k, v in row.items():
+                if k != "iteration" and isinstance(v, float | int) and math.isfinite(v):
+                    self.writer.add_scalar(k, v, self.iteration)
+        parts = " ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in terms.items())
+        self.progress(f"it {self.iteration:6d} | samples {self.samples:9,d} | ep.len {nel:.3f}"
+                      f" | {its:.2f} it/s | ETA {max(remain, 0) / 60:.1f} min | ppo {parts}")
