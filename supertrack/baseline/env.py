@@ -52,7 +52,7 @@ class TrackingEnv(VecEnv):
         sims, kins = [], []
         for shard in self.gym.shards:
             sims.append(shard.sim)
-            kins.append(shard.kinematic(1)[0])
+            kins.append(shard.kin_next)
         obs = self.features.features(BodyState.cat(sims), BodyState.cat(kins))
         return TensorDict({"policy": obs}, batch_size=[self.num_envs])
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -80,13 +80,42 @@ class Episode:
 
 @dataclass
 class _Slots:
-    """Per-character episode recordings, ``[N, max_len, ...]``."""
+    """Per-character episode recordings, one packed row a frame: ``rows [N, max_len, D]`` holds
+    S and K (``B x 13`` each: pos, vel, rot, ang), target rotations (``J x 4``) and target
+    velocities (``J x 3``) side by side, so that recording a frame is one write."""
 
-    sim: Tensor
-    kin: Tensor
-    target_rot: Tensor
-    target_vel: Tensor
-    length: Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
+    rows: Tensor
+    bodies: int
+    joints: int
+    length: Tensor
+
+    def split(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Views ``(S [..., B, 13], K [..., B, 13], target_rot [..., J, 4], target_vel [..., J, 3])`` of rows."""
+        b, j = 13 * self.bodies, self.joints
+        return (x[..., :b].unflatten(-1, (self.bodies, 13)), x[..., b : 2 * b].unflatten(-1, (self.bodies, 13)),
+                x[..., 2 * b : 2 * b + 4 * j].unflatten(-1, (j, 4)), x[..., 2 * b + 4 * j :].unflatten(-1, (j, 3)))
+
+    @property
+    def sim(self) -> Tensor:
+        return self.split(self.rows)[0]
+
+    @property
+    def kin(self) -> Tensor:
+        return self.split(self.rows)[1]
+
+    @property
+    def target_rot(self) -> Tensor:
+        return self.split(self.rows)[2]
+
+    @property
+    def target_vel(self) -> Tensor:
+        return self.split(self.rows)[3]
+
+
+def pack_row(sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> Tensor:
+    """One recorded frame per character, ``[N, D]`` in the layout of :class:`_Slots`."""
+    return torch.cat((sim.flat().flatten(-2), kin.flat().flatten(-2), target_rot.flatten(-2),
+                      target_vel.flatten(-2)), dim=-1)
 
 
 def _geom_lowest(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> float:
@@ -106,6 +135,8 @@ class GymShard:
     """Characters tracking a :class:`Reference`, stepped in the calling thread; see the module
     docstring. :class:`Gym` runs one shard per thread."""
 
+    START_POOL = 1024  # random starts drawn at a time
+
     def __init__(self, character: Character, reference: Reference, config: GymConfig, characters: int,
                  seed: int, lift: Tensor | None = None, kinematics: Kinematics | None = None,
                  maths: StepMaths | None = None):
@@ -118,9 +149,11 @@ class GymShard:
             raise ValueError("physics step x substeps must equal the reference frame time")
         self.model = base
         self.models = [copy.copy(base) for _ in range(n)]
+        self._springs = [m.qpos_spring[7:] for m in self.models]  # views into each model's memory
         self.data = mujoco.MjData(base)
         self.kin = kinematics or Kinematics(character)
-        self.maths = maths or StepMaths(self.kin, config.alpha, config.target_velocity, config.compile)
+        self.lift = _reference_lift(base, self.kin, reference) if lift is None else lift
+        self.maths = maths or StepMaths(self.kin, reference, self.lift, config)
         self.layout = self.kin.layout
         self.nstate = mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         self.ncontrol = base.nv
@@ -130,29 +163,34 @@ class GymShard:
         self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
         self._kd_dof = np.asarray(base.dof_damping, dtype=np.float64).copy()  # kd per dof
         self.gen = torch.Generator().manual_seed(seed)
-        self.lift = _reference_lift(base, self.kin, reference) if lift is None else lift
+        self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2, 0  # see sample_starts
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
         self.done = self.fell = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
         self.sim: BodyState | None = None
         self._kin_now: BodyState | None = None  # the reference at each character's current frame
+        self._next: tuple[BodyState, Tensor, Tensor] | None = None  # and at the next: (K, joint rot, joint vel)
         cap = (self.cfg.max_frames or 512) + 1
         b, j = character.num_bodies, character.num_joints
-        self.slots = _Slots(
-            sim=torch.zeros(n, cap, b, 13), kin=torch.zeros(n, cap, b, 13),
-            target_rot=torch.zeros(n, cap, j, 4), target_vel=torch.zeros(n, cap, j, 3),
-            length=torch.zeros(n, dtype=torch.long),
-        )
+        self.slots = _Slots(torch.zeros(n, cap, 26 * b + 7 * j), b, j, torch.zeros(n, dtype=torch.long))
+        self._rows = torch.arange(n)
+        self._ends = (torch.zeros(n, dtype=torch.bool),) * 4  # fell, clip end, capped, diverged (last step)
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
     def sample_starts(self, count: int) -> tuple[Tensor, Tensor]:
-        """Random ``(clip, frame)`` starts, clips drawn by weight, frames uniform. ``[count]`` each."""
-        ref = self.ref
-        clip = torch.multinomial(ref.weights, count, replacement=True, generator=self.gen)
-        last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
-        frame = (torch.rand(count, generator=self.gen) * last).long()
-        return clip, frame
+        """Random ``(clip, frame)`` starts, clips drawn by weight, frames uniform. ``[count]`` each.
+
+        Drawn ``START_POOL`` at a time (a step resets only a few characters), then handed out in order.
+        """
+        if self._pool_at + count > self._pool[0].numel():
+            ref, m = self.ref, max(self.START_POOL, count)
+            clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
+            last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
+            frame = (torch.rand(m, generator=self.gen) * last).long()
+            self._pool, self._pool_at = (clip, frame), 0
+        a, self._pool_at = self._pool_at, self._pool_at + count
+        return self._pool[0][a : a + count], self._pool[1][a : a + count]
 
     def reset(self, idx: Tensor) -> None:
         """Put characters ``idx`` at random reference starts, lifted clear of the floor."""
@@ -163,11 +201,7 @@ class GymShard:
 
     def place(self, idx: Tensor, clip: Tensor, frame: Tensor) -> None:
         """Put characters ``idx`` in the reference pose of ``(clip, frame)``, lifted clear of the floor."""
-        kin, jrot, jvel = self.ref.lookup(clip, frame)
-        row, _ = self.ref.frame_index(clip, frame)
-        root = kin[:, 0].map(torch.Tensor.double)
-        root.pos[:, 2] += self.lift[row].double()
-        qpos, qvel = self.kin.joint_coordinates(root, jrot.double(), jvel.double())
+        qpos, qvel, fresh, kin, nxt = self.maths.place(clip, frame)
         ids = idx.numpy()
         self.state[ids, 0] = 0.0
         self.state[ids, 1 : 1 + self.layout.nq] = qpos.numpy()
@@ -175,28 +209,28 @@ class GymShard:
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
-        # Compiled, reading every character's state costs less than reading a few eagerly.
-        self.sim = self.read_state() if self.sim is None or self.cfg.compile else self._merge_state(idx)
-        if self._kin_now is None:
-            self._kin_now = self.ref.lookup(self.clip, self.t)[0]
-        else:
-            for name in ("pos", "vel", "rot", "ang"):
-                getattr(self._kin_now, name)[idx] = getattr(kin, name)
-
-    def read_state(self) -> BodyState:
-        nq, nv = self.layout.nq, self.layout.nv
-        qpos = torch.from_numpy(self.state[:, 1 : 1 + nq])
-        qvel = torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
-        return self.maths.read(qpos, qvel)
-
-    def _merge_state(self, idx: Tensor) -> BodyState:
-        nq, nv = self.layout.nq, self.layout.nv
-        qpos = torch.from_numpy(self.state[idx.numpy(), 1 : 1 + nq])
-        qvel = torch.from_numpy(self.state[idx.numpy(), 1 + nq : 1 + nq + nv])
-        fresh = self.kin.body_states(qpos, qvel).map(lambda t: t.float())
+        if self.sim is None:  # every character, at construction
+            self.sim, self._kin_now, self._next = fresh, kin, nxt
+            return
         for name in ("pos", "vel", "rot", "ang"):
             getattr(self.sim, name)[idx] = getattr(fresh, name)
-        return self.sim
+            getattr(self._kin_now, name)[idx] = getattr(kin, name)
+            getattr(self._next[0], name)[idx] = getattr(nxt[0], name)
+        self._next[1][idx] = nxt[1]
+        self._next[2][idx] = nxt[2]
+
+    def coordinates(self) -> tuple[Tensor, Tensor]:
+        """Views of every character's ``qpos [N, nq]`` and ``qvel [N, nv]`` in the state array."""
+        nq, nv = self.layout.nq, self.layout.nv
+        return torch.from_numpy(self.state[:, 1 : 1 + nq]), torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
+
+    def read_state(self) -> BodyState:
+        return self.maths.read(*self.coordinates())
+
+    @property
+    def kin_next(self) -> BodyState:
+        """The reference one frame after each character's current frame, ``K_next [N, B]``."""
+        return self._next[0]
 
     # -- stepping ----------------------------------------------------------------------------
     def kinematic(self, offset: int = 0) -> tuple[BodyState, Tensor, Tensor]:
@@ -211,9 +245,8 @@ class GymShard:
         ``after_physics(S_{t+1}, K_{t+1})``, if given, sees the new states before finished
         characters are reset (a reward, say); ``done``/``fell``/``timed_out`` then say who ended.
         """
-        sim, kin_now = self.sim, self._kin_now
-        kin_next, target_rot, target_vel = self.control(policy)
-        self._record(sim, kin_now, target_rot, target_vel)
+        kin_next, target_rot, target_vel, row = self._apply_policy(policy, self._kin_now)
+        self._record(row)
         self.advance()
         self._kin_now = kin_next
         if after_physics is not None:
@@ -225,16 +258,25 @@ class GymShard:
 
         Returns ``(K_next [N, B], target_rot [N, J, 4], target_vel [N, J, 3])``.
         """
-        kin_next, k_rot, k_vel = self.kinematic(1)
-        target_rot, target_vel, springs, dof_vel = self.maths.targets(policy(self.sim, kin_next), k_rot, k_vel)
+        return self._apply_policy(policy, self._kin_now)[:3]
+
+    def _apply_policy(self, policy: Policy, kin_now: BodyState):
+        """:meth:`control`, and the frame's record row (S_t, K_t, T_t) packed."""
+        kin_next, k_rot, k_vel = self._next
+        target_rot, target_vel, springs, dof_vel, row = self.maths.targets(
+            policy(self.sim, kin_next), k_rot, k_vel, self.sim, kin_now)
         self._set_springs(springs, dof_vel)
-        return kin_next, target_rot, target_vel
+        return kin_next, target_rot, target_vel, row
 
     def advance(self) -> BodyState:
-        """Step the physics through one control step and read the new state ``S [N, B]``."""
+        """Step the physics through one control step and read the new state ``S [N, B]`` (and the
+        reference one frame on, for the next control step)."""
         self.physics()
         self.t += 1
-        self.sim = self.read_state()
+        head_z = self._next[0].pos[:, self.character.head, 2]  # the reference this step tracked
+        self.sim, *nxt, self._ends = self.maths.advance(*self.coordinates(), self.clip, self.t, head_z,
+                                                         self.slots.length)
+        self._next = tuple(nxt)
         return self.sim
 
     def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
@@ -245,9 +287,8 @@ class GymShard:
 
     def _set_springs(self, springs: Tensor, dof_vel: Tensor) -> None:
         """``springs [N, nq - 7]`` into each model's ``qpos_spring``; ``kd * dof_vel`` as forces."""
-        springs = springs.numpy()
-        for i, m in enumerate(self.models):
-            m.qpos_spring[7:] = springs[i]
+        for view, row in zip(self._springs, springs.numpy(), strict=True):
+            view[:] = row
         self._control[:, :, 6:] = (dof_vel.numpy() * self._kd_dof[6:])[:, None, :]
 
     def physics(self) -> None:
@@ -255,47 +296,31 @@ class GymShard:
         run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
         self.state[:] = self._out[:, -1]
 
-    def _record(self, sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> None:
+    def _record(self, row: Tensor) -> None:
+        """Append each character's packed frame ``row [N, D]`` to its episode."""
         s = self.slots
-        rows = torch.arange(len(self.models))
-        at = s.length
-        s.sim[rows, at] = sim.flat()
-        s.kin[rows, at] = kin.flat()
-        s.target_rot[rows, at] = target_rot
-        s.target_vel[rows, at] = target_vel
+        s.rows[self._rows, s.length] = row
         s.length += 1
 
     def _finish(self, kin: BodyState) -> list[Episode]:
         """End episodes that are over, hand them out, and reset those characters."""
-        cfg = self.cfg
-        s = self.slots
-        head = self.character.head
-        fell = ((self.sim.pos[:, head, 2] - kin.pos[:, head, 2]).abs() > cfg.fall_height) & (
-            s.length >= cfg.min_frames
-        )
-        ref = self.ref
-        clip_end = ~ref.cyclic[self.clip] & (self.t >= ref.clip_len[self.clip] - 1)
-        capped = (s.length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fell)
-        diverged = ~torch.isfinite(self.sim.pos).all(-1).all(-1)
+        fell, clip_end, capped, diverged = self._ends
         done = fell | clip_end | capped | diverged
         # Who ended this step: ``fell`` (or diverged) is a failure, ``timed_out`` the clip or cap.
         self.done, self.fell, self.timed_out = done, fell | diverged, (clip_end | capped) & ~(fell | diverged)
         idx = torch.nonzero(done).flatten()
+        if idx.numel() == 0:
+            return []
+        s = self.slots
+        n = s.length[idx]
+        # Close each episode with its final state (its targets, never applied, repeat the last ones).
+        last_targets = s.rows[idx, n - 1, 26 * s.bodies :]
+        s.rows[idx, n] = torch.cat((self.sim.flat()[idx].flatten(-2), kin.flat()[idx].flatten(-2), last_targets), -1)
         episodes = []
-        for i in idx.tolist():
-            n = int(s.length[i])
-            # Close the episode with its final state (targets unused).
-            s.sim[i, n] = self.sim[i].flat()
-            s.kin[i, n] = kin[i].flat()
-            s.target_rot[i, n] = s.target_rot[i, n - 1]
-            s.target_vel[i, n] = s.target_vel[i, n - 1]
-            episodes.append(Episode(
-                sim=BodyState.from_flat(s.sim[i, : n + 1].clone()),
-                kin=BodyState.from_flat(s.kin[i, : n + 1].clone()),
-                target_rot=s.target_rot[i, : n + 1].clone(),
-                target_vel=s.target_vel[i, : n + 1].clone(),
-                clip=int(self.clip[i]), fell=bool(fell[i]),
-            ))
+        for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(), strict=True):
+            sim, kin_k, target_rot, target_vel = s.split(s.rows[i, : k + 1].clone())
+            episodes.append(Episode(BodyState.from_flat(sim), BodyState.from_flat(kin_k), target_rot, target_vel,
+                                    clip=c, fell=f))
         self.reset(idx)
         return episodes
 
@@ -320,8 +345,10 @@ class Gym:
             j = character.num_joints
             for shard in self.shards:
                 n = len(shard.models)
-                shard.read_state()
-                shard.maths.targets(torch.zeros(n, j, 3), shard.kinematic(1)[1], torch.zeros(n, j, 3))
+                shard.maths.advance(*shard.coordinates(), shard.clip, shard.t, shard.kin_next.pos[:, 0, 2],
+                                    shard.slots.length)
+                shard.maths.targets(torch.zeros(n, j, 3), shard._next[1], torch.zeros(n, j, 3), shard.sim,
+                                    shard._kin_now)
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
 
     @property
@@ -347,27 +374,84 @@ class Gym:
 class StepMaths:
     """The per-step tensor maths of a shard, optionally compiled (shared by all shards of a gym).
 
-    ``read(qpos, qvel) -> BodyState`` (float32) and ``targets(offsets, k_rot, k_vel) ->
-    (target_rot, target_vel, springs, dof_vel)`` (PD targets and their joint-coordinate form).
+    - ``read(qpos, qvel) -> S`` (float32 body states);
+    - ``advance(qpos, qvel, clip, t, head_z, length) -> (S, K, joint_rot, joint_vel, ends)``: the
+      state after physics, the reference at ``t + 1`` (what the next control step tracks), and who
+      ended (``ends``: fell, clip end, capped, diverged, each ``[N]``) given the tracked reference's
+      head height and the episode lengths;
+    - ``targets(offsets, k_rot, k_vel, S, K) -> (target_rot, target_vel, springs, dof_vel, row)``: PD
+      targets, their joint-coordinate form, and the frame's packed record row;
+    - ``place(clip, frame) -> (qpos, qvel, S, K, (K_next, rot, vel))``: a reference pose lifted clear
+      of the floor, as MuJoCo state and as body states, with the reference there and one frame on.
+      Compiled, it runs in blocks of ``PLACE_BLOCK`` characters (padded) so that the few resets of a
+      step are one small fixed-shape call.
     """
 
-    def __init__(self, kin: Kinematics, alpha: float, target_velocity: bool, compile: bool):
+    PLACE_BLOCK = 8
+
+    def __init__(self, kin: Kinematics, ref: Reference, lift: Tensor, cfg: GymConfig):
         self.kin = kin
-        self.alpha = alpha
-        self.target_velocity = target_velocity
-        self.read = torch.compile(self._read, dynamic=False) if compile else self._read
-        self.targets = torch.compile(self._targets, dynamic=False) if compile else self._targets
+        self.ref = ref
+        self.lift = lift
+        self.cfg = cfg
+        self.compiled = compile = cfg.compile
+        wrap = (lambda f: torch.compile(f, dynamic=False)) if compile else (lambda f: f)
+        self.read = wrap(self._read)
+        self.advance = wrap(self._advance)
+        self.targets = wrap(self._targets)
+        self._place_fn = wrap(self._place)
 
     def _read(self, qpos: Tensor, qvel: Tensor) -> BodyState:
         return self.kin.body_states(qpos, qvel).map(lambda t: t.float())
 
-    def _targets(self, offsets: Tensor, k_rot: Tensor, k_vel: Tensor):
+    def _advance(self, qpos: Tensor, qvel: Tensor, clip: Tensor, t: Tensor, head_z: Tensor, length: Tensor):
+        cfg, ref = self.cfg, self.ref
+        sim = self._read(qpos, qvel)
+        fell = ((sim.pos[:, self.kin.character.head, 2] - head_z).abs() > cfg.fall_height) & (length >= cfg.min_frames)
+        clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
+        capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fell)
+        diverged = ~torch.isfinite(sim.pos).all(-1).all(-1)
+        return (sim, *ref.lookup(clip, t + 1), (fell, clip_end, capped, diverged))
+
+    def _place(self, clip: Tensor, frame: Tensor):
+        kin, jrot, jvel = self.ref.lookup(clip, frame)
+        row, _ = self.ref.frame_index(clip, frame)
+        root = kin[:, 0].map(torch.Tensor.double)
+        root.pos[:, 2] += self.lift[row].double()
+        qpos, qvel = self.kin.joint_coordinates(root, jrot.double(), jvel.double())
+        return qpos, qvel, self._read(qpos, qvel), kin, self.ref.lookup(clip, frame + 1)
+
+    def place(self, clip: Tensor, frame: Tensor):
+        """See the class docstring; ``clip``, ``frame``: ``[N]``."""
+        if not self.compiled:
+            return self._place(clip, frame)
+        n, k = clip.numel(), self.PLACE_BLOCK
+        parts = []
+        for a in range(0, n, k):
+            rows = torch.arange(a, min(a + k, n))
+            pad = torch.cat((rows, rows[:1].expand(k - rows.numel())))  # fixed shape: repeat the first row
+            parts.append(_rows(self._place_fn(clip[pad], frame[pad]), rows.numel()))
+        if len(parts) == 1:
+            return parts[0]
+        nxt = [p[4] for p in parts]
+        return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
+                BodyState.cat([p[2] for p in parts]), BodyState.cat([p[3] for p in parts]),
+                (BodyState.cat([x[0] for x in nxt]), torch.cat([x[1] for x in nxt]), torch.cat([x[2] for x in nxt])))
+
+    def _targets(self, offsets: Tensor, k_rot: Tensor, k_vel: Tensor, sim: BodyState, kin: BodyState):
         c = self.kin.character
         offsets = mask_hinges(offsets.float(), c.hinge_axes[1:], c.hinge_mask)
-        target_rot = pd_targets(offsets, k_rot, self.alpha)
-        target_vel = k_vel if self.target_velocity else torch.zeros_like(k_vel)
+        target_rot = pd_targets(offsets, k_rot, self.cfg.alpha)
+        target_vel = k_vel if self.cfg.target_velocity else torch.zeros_like(k_vel)
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
-        return target_rot, target_vel, springs, dof_vel
+        return target_rot, target_vel, springs, dof_vel, pack_row(sim, kin, target_rot, target_vel)
+
+
+def _rows(out, m: int):
+    """The first ``m`` rows of every tensor in a (nested) tuple of tensors and body states."""
+    if isinstance(out, tuple):
+        return tuple(_rows(o, m) for o in out)
+    return out[:m]
 
 
 def _run_shard(shard: GymShard, policy: Policy, steps: int) -> list[Episode]:

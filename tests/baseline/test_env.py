@@ -54,6 +54,9 @@ def test_step_rewards_each_character_on_its_new_state(env: TrackingEnv):
 
 def test_the_frame_cap_is_a_time_out(character: Character, reference: Reference):
     env = make_env(character, reference, max_frames=10)
+    for shard in env.gym.shards:  # from the clip's start, so that no clip ends within the 10 frames
+        n = len(shard.models)
+        shard.place(torch.arange(n), torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long))
     try:
         for i in range(10):
             _, _, dones, extras = env.step(torch.zeros(N, env.num_actions))

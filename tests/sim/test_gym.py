@@ -232,3 +232,30 @@ def test_gym_rejects_mismatched_rates(character: Character, cyclic_ref: Referenc
     """Physics step times substeps must equal the reference frame time (2 x 1/240 s is not 1/60 s)."""
     with pytest.raises(ValueError, match="substeps"):
         Gym(character, cyclic_ref, GymConfig(characters=2, threads=1, substeps=2))
+
+
+def test_compiled_steps_match_eager(character: Character, once_ref: Reference):
+    """gym.compile only changes speed: the same seed gives the same episodes, states and resets."""
+    def policy(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+        return 0.3 * torch.sin(sim.pos[:, 1:, :1].expand(-1, -1, 3) * 7.0)  # some state feedback
+
+    gyms = [Gym(character, once_ref, GymConfig(characters=12, threads=1, compile=c, seed=3)) for c in (False, True)]
+    try:
+        runs = [run(g, 90, policy) for g in gyms]
+        assert len(runs[0]) >= 3  # several steps ended episodes (and reset characters)
+        assert [k for k, _ in runs[0]] == [k for k, _ in runs[1]]  # the same steps end episodes
+        for (_, a), (_, b) in zip(*runs, strict=True):
+            assert [(e.length, e.clip, e.fell) for e in a] == [(e.length, e.clip, e.fell) for e in b]
+            for x, y in zip(a, b, strict=True):
+                assert torch.allclose(x.sim.pos, y.sim.pos, atol=1e-4)
+                assert torch.allclose(x.target_rot, y.target_rot, atol=1e-5)
+        eager, compiled = (g.shards[0] for g in gyms)
+        assert torch.allclose(eager.sim.pos, compiled.sim.pos, atol=1e-4)
+        assert torch.allclose(eager.kin_next.pos, compiled.kin_next.pos)
+        # Placing more characters than one compiled block (8) at once.
+        clip, frame = torch.zeros(11, dtype=torch.long), torch.arange(11) * 9
+        for x, y in zip(eager.maths.place(clip, frame)[:2], compiled.maths.place(clip, frame)[:2], strict=True):
+            assert x.shape == y.shape == (11, x.shape[1]) and torch.allclose(x, y, atol=1e-6)
+    finally:
+        for g in gyms:
+            g.close()
