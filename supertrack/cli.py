@@ -91,29 +91,25 @@ def cmd_bench_gym(args: argparse.Namespace) -> None:
 
 
 # -- train ----------------------------------------------------------------------------------
-def cmd_train(args: argparse.Namespace) -> None:
+def _prepare_run(args: argparse.Namespace, load, fresh):
+    """The config, character and reference of a training command: ``load(path)`` the run's own
+    config with ``--resume``, else ``fresh()``; ``--set`` overrides on top; a budget required."""
     from pathlib import Path
 
     from supertrack.character.reference import build_reference
     from supertrack.character.registry import get_character
-    from supertrack.learn.config import apply_overrides, load_yaml, preset
-    from supertrack.learn.trainer import Trainer
+    from supertrack.learn.config import apply_overrides
     from supertrack.mocap.database import load_database
 
     out = Path(args.out)
     if args.resume:
         if not (out / "config.yaml").exists():
             raise SupertrackError(f"--resume: {out} holds no run (no config.yaml)")
-        cfg = load_yaml(out / "config.yaml")
+        cfg = load(out / "config.yaml")
     else:
         if (out / "checkpoint.pt").exists():
             raise SupertrackError(f"{out} already holds a run: pass --resume to continue it, or another --out")
-        cfg = preset(args.preset)
-        cfg.data = [args.data] if isinstance(args.data, str) else list(args.data)
-        cfg.seed = args.seed
-        cfg.gym.seed = args.seed
-        if args.characters:
-            cfg.gym.characters = args.characters
+        cfg = fresh()
     try:
         apply_overrides(cfg, args.set or [])
     except ValueError as e:
@@ -122,14 +118,33 @@ def cmd_train(args: argparse.Namespace) -> None:
         raise SupertrackError("give a budget: --minutes M or --iterations N")
     db = load_database(cfg.data)
     char = get_character(cfg.character, db)
-    ref = build_reference(db.clips, char, db.weights)
-    print(f"train: {char.name} on {', '.join(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
-          f"{cfg.gym.characters} characters; run folder {out}", flush=True)
-    trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
+    return out, cfg, char, build_reference(db.clips, char, db.weights)
+
+
+def _finish_training(trainer, args: argparse.Namespace, out) -> None:
     result = trainer.run(minutes=args.minutes, iterations=args.iterations)
     print(f"done: {result['iterations']} iterations, {result['samples']:,} samples; checkpoint in {out}")
     if args.json:
-        _print_json({k: v for k, v in result.items()})
+        _print_json(result)
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from supertrack.learn.config import load_yaml, preset
+    from supertrack.learn.trainer import Trainer
+
+    def fresh():
+        cfg = preset(args.preset)
+        cfg.data = [args.data] if isinstance(args.data, str) else list(args.data)
+        cfg.seed = cfg.gym.seed = args.seed
+        if args.characters:
+            cfg.gym.characters = args.characters
+        return cfg
+
+    out, cfg, char, ref = _prepare_run(args, load_yaml, fresh)
+    print(f"train: {char.name} on {', '.join(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
+          f"{cfg.gym.characters} characters; run folder {out}", flush=True)
+    trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
+    _finish_training(trainer, args, out)
 
 
 # -- eval -----------------------------------------------------------------------------------
@@ -293,43 +308,25 @@ def cmd_bench_inference(args: argparse.Namespace) -> None:
 
 # -- PPO baseline and the comparison ---------------------------------------------------------
 def cmd_baseline_ppo(args: argparse.Namespace) -> None:
-    from pathlib import Path
-
     import yaml
 
     from supertrack.baseline.config import PPOConfig, from_dict
     from supertrack.baseline.ppo import PPOTrainer
-    from supertrack.character.reference import build_reference
-    from supertrack.character.registry import get_character
-    from supertrack.learn.config import apply_overrides
-    from supertrack.mocap.database import load_database
 
-    out = Path(args.out)
-    if args.resume:
-        if not (out / "config.yaml").exists():
-            raise SupertrackError(f"--resume: {out} holds no run (no config.yaml)")
-        cfg = from_dict(yaml.safe_load((out / "config.yaml").read_text()))
-    else:
-        if (out / "checkpoint.pt").exists():
-            raise SupertrackError(f"{out} already holds a run: pass --resume to continue it, or another --out")
+    def fresh():
         cfg = PPOConfig(data=[args.data], seed=args.seed)
         cfg.gym.seed = args.seed
+        return cfg
+
+    out, cfg, char, ref = _prepare_run(args, lambda p: from_dict(yaml.safe_load(p.read_text())), fresh)
     try:
-        apply_overrides(cfg, args.set or [])
+        cfg.validate()
     except ValueError as e:
         raise SupertrackError(str(e)) from None
-    if args.minutes is None and args.iterations is None:
-        raise SupertrackError("give a budget: --minutes M or --iterations N")
-    db = load_database(cfg.data)
-    char = get_character(cfg.character, db)
-    ref = build_reference(db.clips, char, db.weights)
     print(f"baseline ppo: {char.name} on {', '.join(ref.names)} ({ref.num_frames} frames), "
           f"{cfg.gym.characters} characters x {cfg.steps_per_update} steps an update; run folder {out}", flush=True)
     trainer = PPOTrainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
-    result = trainer.run(minutes=args.minutes, iterations=args.iterations)
-    print(f"done: {result['iterations']} iterations, {result['samples']:,} samples; checkpoint in {out}")
-    if args.json:
-        _print_json(result)
+    _finish_training(trainer, args, out)
 
 
 def cmd_bench_compare(args: argparse.Namespace) -> None:

@@ -12,7 +12,6 @@ with the policy's exploration noise), TensorBoard logs under ``tb/`` and ``check
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -32,7 +31,7 @@ from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
 from supertrack.learn.features import Normalizer, fit_stats
 from supertrack.learn.networks import Policy
-from supertrack.learn.trainer import _tensorboard
+from supertrack.learn.runlog import Budget, RunLog
 from supertrack.sim.gym import Gym
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
@@ -118,8 +117,7 @@ class PPOTrainer:
         self.out.mkdir(parents=True, exist_ok=True)
         save_yaml(cfg, self.out / "config.yaml")
         (self.out / "character.xml").write_text(character.mjcf)
-        self.writer = _tensorboard(self.out / "tb")
-        self.metrics = open(self.out / "metrics.jsonl", "a")
+        self.log = RunLog(self.out, progress)
 
     @property
     def samples(self) -> int:
@@ -169,25 +167,24 @@ class PPOTrainer:
     def run(self, minutes: float | None = None, iterations: int | None = None) -> dict:
         """Train until the time or iteration budget (of this call) is spent, or Ctrl-C."""
         cfg = self.cfg
-        self._t0 = time.time()
-        deadline = self._t0 + 60.0 * minutes if minutes else math.inf
-        stop_at = self.iteration + iterations if iterations else None
+        budget = Budget.start(minutes, iterations, self.iteration)
+        self._t0 = budget.t0
         if self.env.weights is None:
             w = self.env.calibrate(cfg.calibration_steps)
             self.progress("reward weights from the zero policy: " + " ".join(f"{k}={v:.3g}" for k, v in w.items()))
         obs = self.env.get_observations()
         self.alg.train_mode()
         last_log = last_ckpt = time.time()
-        it0, logged = self.iteration, {}
+        logged = {}
         try:
-            while time.time() < deadline and (stop_at is None or self.iteration < stop_at):
+            while budget.running(self.iteration):
                 obs, logged = self.iterate(obs)
                 if not all(math.isfinite(v) for v in logged.values()):
                     raise SupertrackError(f"iteration {self.iteration}: non-finite PPO losses {logged}; the last "
                                           f"good checkpoint is in {self.out}")
                 now = time.time()
                 if now - last_log >= cfg.log_every_s:
-                    self._log(logged, it0, deadline, stop_at)
+                    self._log(logged, budget)
                     last_log = now
                 if now - last_ckpt >= cfg.checkpoint_every_s:
                     self.save()
@@ -197,27 +194,13 @@ class PPOTrainer:
         finally:
             self.gym.close()
             if logged:
-                self._log(logged, it0, deadline, stop_at)
+                self._log(logged, budget)
             self.save()
-            self.metrics.close()
-            if self.writer is not None:
-                self.writer.close()
+            self.log.close()
         return {"iterations": self.iteration, "samples": self.samples,
                 "normalized_episode_length": self.env.normalized_episode_length, **logged}
 
-    def _log(self, terms: dict, it0: int, deadline: float, stop_at: int | None) -> None:
-        elapsed = time.time() - self._t0
-        its = (self.iteration - it0) / max(elapsed, 1e-9)
-        remain = deadline - time.time() if deadline < math.inf else (stop_at - self.iteration) / max(its, 1e-9)
-        nel = self.env.normalized_episode_length
+    def _log(self, terms: dict, budget: Budget) -> None:
         row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
-               "normalized_episode_length": nel, "iterations_per_s": its, **terms}
-        self.metrics.write(json.dumps(row) + "\n")
-        self.metrics.flush()
-        if self.writer is not None:
-            for k, v in row.items():
-                if k != "iteration" and isinstance(v, float | int) and math.isfinite(v):
-                    self.writer.add_scalar(k, v, self.iteration)
-        parts = " ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in terms.items())
-        self.progress(f"it {self.iteration:6d} | samples {self.samples:9,d} | ep.len {nel:.3f}"
-                      f" | {its:.2f} it/s | ETA {max(remain, 0) / 60:.1f} min | ppo {parts}")
+               "normalized_episode_length": self.env.normalized_episode_length, **terms}
+        self.log.write(row, budget, {"ppo": terms})

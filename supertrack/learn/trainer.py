@@ -7,8 +7,6 @@ A run folder holds ``config.yaml``, ``character.xml``, ``metrics.jsonl``, Tensor
 from __future__ import annotations
 
 import contextlib
-import json
-import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -26,6 +24,7 @@ from supertrack.learn.config import TrainConfig, save_yaml, to_dict
 from supertrack.learn.features import FeatureStats, Normalizer, fit_stats
 from supertrack.learn.losses import LossWeights, policy_frame, policy_loss, world_model_frame, world_model_loss
 from supertrack.learn.networks import Policy, WorldModel
+from supertrack.learn.runlog import Budget, RunLog
 from supertrack.sim.gym import Gym
 
 
@@ -90,8 +89,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         save_yaml(cfg, self.out / "config.yaml")
         (self.out / "character.xml").write_text(character.mjcf)
-        self.writer = _tensorboard(self.out / "tb")
-        self.metrics = open(self.out / "metrics.jsonl", "a")
+        self.log = RunLog(self.out, progress)
 
     # -- state --------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -211,21 +209,20 @@ class Trainer:
     def run(self, minutes: float | None = None, iterations: int | None = None) -> dict:
         """Train until the time or iteration budget (of this call) is spent, or Ctrl-C."""
         cfg = self.cfg
-        self._t0 = time.time()
-        deadline = self._t0 + 60.0 * minutes if minutes else math.inf
-        stop_at = self.iteration + iterations if iterations else None
+        budget = Budget.start(minutes, iterations, self.iteration)
+        self._t0 = budget.t0
         self.collector.start()
         last_log = last_ckpt = time.time()
-        it0, logged = self.iteration, {}
+        logged = {}
         try:
             self.progress(f"gathering {cfg.min_buffer_frames} frames before the first update...")
             while self.buffer.size < cfg.min_buffer_frames or not self.buffer.can_sample(cfg.policy.window):
                 self.collect()
                 time.sleep(0.05)
-                if time.time() > deadline:
+                if time.time() > budget.deadline:
                     break
             self.collector.throttled = cfg.gym_steps_per_iteration > 0
-            while time.time() < deadline and (stop_at is None or self.iteration < stop_at):
+            while budget.running(self.iteration):
                 self.collector.allow()
                 self.collect()
                 logged = {**self.world_model_step(), **self.policy_step()}
@@ -234,7 +231,7 @@ class Trainer:
                     self.collector.update_policy(self.models.policy, self.iteration)
                 now = time.time()
                 if now - last_log >= cfg.log_every_s:
-                    self._log(logged, it0, deadline, stop_at)
+                    self._log(logged, budget)
                     last_log = now
                 if now - last_ckpt >= cfg.checkpoint_every_s:
                     self.save()
@@ -245,37 +242,16 @@ class Trainer:
             self.collector.stop()
             self.gym.close()
             if logged:
-                self._log(logged, it0, deadline, stop_at)
+                self._log(logged, budget)
             self.save()
-            self.metrics.close()
-            if self.writer is not None:
-                self.writer.close()
+            self.log.close()
         return {"iterations": self.iteration, "samples": self.samples,
                 "normalized_episode_length": self.normalized_episode_length, **logged}
 
-    def _log(self, terms: dict, it0: int, deadline: float, stop_at: int | None) -> None:
-        elapsed = time.time() - self._t0
-        its = (self.iteration - it0) / max(elapsed, 1e-9)
-        remain = deadline - time.time() if deadline < math.inf else (stop_at - self.iteration) / max(its, 1e-9)
+    def _log(self, terms: dict, budget: Budget) -> None:
         row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
-               "normalized_episode_length": self.normalized_episode_length, "iterations_per_s": its,
-               "buffer_frames": self.buffer.size, **terms}
-        self.metrics.write(json.dumps(row) + "\n")
-        self.metrics.flush()
-        if self.writer is not None:
-            for k, v in row.items():
-                if k != "iteration" and isinstance(v, float | int) and math.isfinite(v):
-                    self.writer.add_scalar(k, v, self.iteration)
-        wm = " ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in terms.items() if k.startswith("world_model/"))
-        pol = " ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in terms.items() if k.startswith("policy/"))
-        nel = self.normalized_episode_length
-        self.progress(f"it {self.iteration:6d} | samples {self.samples:9,d} | ep.len {nel:.3f}"
-                      f" | {its:.2f} it/s | ETA {max(remain, 0) / 60:.1f} min | wm {wm} | pol {pol}")
-
-
-def _tensorboard(path: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is a dependency; tolerate its absence in odd installs
-        return None
-    return SummaryWriter(str(path))
+               "normalized_episode_length": self.normalized_episode_length, "buffer_frames": self.buffer.size,
+               **terms}
+        self.log.write(row, budget, {
+            "wm": {k: v for k, v in terms.items() if k.startswith("world_model/")},
+            "pol": {k: v for k, v in terms.items() if k.startswith("policy/")}})

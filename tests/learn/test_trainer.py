@@ -49,9 +49,7 @@ def make_trainer(character: Character, reference: Reference, out: Path, resume: 
 def close(trainer: Trainer) -> None:
     """Release what a Trainer built without run() holds open."""
     trainer.gym.close()
-    trainer.metrics.close()
-    if trainer.writer is not None:
-        trainer.writer.close()
+    trainer.log.close()
 
 
 def fill(trainer: Trainer, frames: int = 600) -> None:
@@ -86,18 +84,19 @@ def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 
 def test_world_model_and_policy_losses_fall(character: Character, reference: Reference, tmp_path: Path):
-    """Over 100 iterations on zero-policy data the world-model position loss and the policy's local position loss
-    both fall: the mean of the last 10 iterations is below that of the first 10."""
+    """Over 200 iterations on zero-policy data the world-model position loss and the policy's local position loss
+    both fall: the mean of the last 20 iterations is below that of the first 20 (the policy's loss is noisy from
+    one iteration to the next, so fewer iterations or a shorter mean make this a coin toss)."""
     tr = make_trainer(character, reference, tmp_path)
     try:
         fill(tr)
-        rows = train(tr, 100)
+        rows = train(tr, 200)
     finally:
         close(tr)
     for key in ("world_model/pos", "world_model/vel", "policy/lpos"):
         values = [r[key] for r in rows]
         assert all(v == v for v in values), key  # no NaN
-        first, last = statistics.mean(values[:10]), statistics.mean(values[-10:])
+        first, last = statistics.mean(values[:20]), statistics.mean(values[-20:])
         assert last < 0.95 * first, (key, first, last)
     assert tr.bad_steps == 0 and tr.wm_weights.calibrated and tr.pol_weights.calibrated
 
