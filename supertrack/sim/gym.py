@@ -11,6 +11,12 @@ and all are stepped together by ``mujoco.rollout`` on a thread pool: 4 physics s
 4. records (S_t, K_t, T_t), ends episodes (512 frames; or after 48 frames if the head is more than
    0.25 m off the reference height; or at the end of a non-cyclic clip) and hands finished
    episodes to the caller, then resets those characters at a random reference frame.
+
+The tensor maths of a step is three calls (:class:`StepMaths`, compiled with ``compile``): the PD
+targets (2), everything after the physics (3 and the end tests of 4, with the reference for the
+next step), and the placement of the characters that restart; what is left in Python is MuJoCo's
+arrays, the recording and the episodes' hand-over, which one shard does while the other's physics
+runs.
 """
 
 from __future__ import annotations
@@ -224,9 +230,6 @@ class GymShard:
         nq, nv = self.layout.nq, self.layout.nv
         return torch.from_numpy(self.state[:, 1 : 1 + nq]), torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
 
-    def read_state(self) -> BodyState:
-        return self.maths.read(*self.coordinates())
-
     @property
     def kin_next(self) -> BodyState:
         """The reference one frame after each character's current frame, ``K_next [N, B]``."""
@@ -374,7 +377,6 @@ class Gym:
 class StepMaths:
     """The per-step tensor maths of a shard, optionally compiled (shared by all shards of a gym).
 
-    - ``read(qpos, qvel) -> S`` (float32 body states);
     - ``advance(qpos, qvel, clip, t, head_z, length) -> (S, K, joint_rot, joint_vel, ends)``: the
       state after physics, the reference at ``t + 1`` (what the next control step tracks), and who
       ended (``ends``: fell, clip end, capped, diverged, each ``[N]``) given the tracked reference's
@@ -396,7 +398,6 @@ class StepMaths:
         self.cfg = cfg
         self.compiled = compile = cfg.compile
         wrap = (lambda f: torch.compile(f, dynamic=False)) if compile else (lambda f: f)
-        self.read = wrap(self._read)
         self.advance = wrap(self._advance)
         self.targets = wrap(self._targets)
         self._place_fn = wrap(self._place)
