@@ -64,7 +64,7 @@ class TrackingEnv(VecEnv):
         def after_physics(sim: BodyState, kin: BodyState) -> None:
             out.update(tracking_terms(sim, kin))
 
-        with torch.inference_mode(inference):
+        with torch.inference_mode(inference), shard.exclusive():
             episodes = shard.step(lambda s, k: offsets, after_physics)
             rewards = reward(out, self.weights, self.w_rew) if self.weights is not None else torch.zeros(len(offsets))
         self.recent_lengths.extend(ep.length - 1 for ep in episodes)

@@ -21,7 +21,9 @@ runs.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -181,6 +183,8 @@ class GymShard:
         self.slots = _Slots(torch.zeros(n, cap, 26 * b + 7 * j), b, j, torch.zeros(n, dtype=torch.long))
         self._rows = torch.arange(n)
         self._ends = (torch.zeros(n, dtype=torch.bool),) * 4  # fell, clip end, capped, diverged (last step)
+        self.turns: threading.Lock | None = None  # shared by a gym's shards: see exclusive()
+        self._holding = False
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
@@ -294,9 +298,30 @@ class GymShard:
             view[:] = row
         self._control[:, :, 6:] = (dof_vel.numpy() * self._kd_dof[6:])[:, None, :]
 
+    @contextlib.contextmanager
+    def exclusive(self):
+        """Inside, this shard's Python runs only while no other shard of the gym runs Python: it
+        takes turns (``self.turns``) and gives its turn away only while MuJoCo steps. One clean
+        hand-over a step instead of the GIL passing back and forth at every torch call."""
+        if self.turns is None:
+            yield
+            return
+        with self.turns:
+            self._holding = True
+            try:
+                yield
+            finally:
+                self._holding = False
+
     def physics(self) -> None:
         """``substeps`` physics steps of every character, in MuJoCo's thread pool."""
-        run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
+        if self._holding:
+            self.turns.release()
+        try:
+            run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
+        finally:
+            if self._holding:
+                self.turns.acquire()
         self.state[:] = self._out[:, -1]
 
     def _record(self, row: Tensor) -> None:
@@ -353,6 +378,10 @@ class Gym:
                 shard.maths.targets(torch.zeros(n, j, 3), shard._next[1], torch.zeros(n, j, 3), shard.sim,
                                     shard._kin_now)
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
+        if k > 1:
+            turns = threading.Lock()
+            for shard in self.shards:
+                shard.turns = turns
 
     @property
     def num_characters(self) -> int:
@@ -457,8 +486,9 @@ def _rows(out, m: int):
 
 def _run_shard(shard: GymShard, policy: Policy, steps: int) -> list[Episode]:
     out: list[Episode] = []
-    for _ in range(steps):
-        out += shard.step(policy)
+    with shard.exclusive():
+        for _ in range(steps):
+            out += shard.step(policy)
     return out
 
 

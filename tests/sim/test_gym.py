@@ -259,3 +259,31 @@ def test_compiled_steps_match_eager(character: Character, once_ref: Reference):
     finally:
         for g in gyms:
             g.close()
+
+
+def test_shards_take_turns_outside_physics(character: Character, cyclic_ref: Reference):
+    """Two shards' Python never runs at once (it would pass the GIL back and forth); physics overlaps.
+
+    The policy sleeps, which releases the GIL: without the turns, the two shards' calls would overlap.
+    """
+    import threading
+    import time
+
+    spans: list[tuple[float, float, int]] = []
+    lock = threading.Lock()
+
+    def slow_policy(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+        t0 = time.perf_counter()
+        time.sleep(0.004)
+        with lock:
+            spans.append((t0, time.perf_counter(), threading.get_ident()))
+        return zero_policy(sim, kin_next)
+
+    gym = make_gym(character, cyclic_ref)
+    try:
+        gym.step(slow_policy, steps=6)
+    finally:
+        gym.close()
+    spans.sort()
+    assert len(spans) == 12 and len({t for _, _, t in spans}) == 2
+    assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
