@@ -47,6 +47,18 @@ def cmd_data_inspect(args: argparse.Namespace) -> None:
         _print_json({"clips": rows, "kind": db.kind, "total_frames_60hz": db.num_frames})
 
 
+def cmd_data_character(args: argparse.Namespace) -> None:
+    from supertrack.character.registry import describe, get_character
+    from supertrack.mocap.database import load_database
+
+    db = load_database(args.data, units=args.units)
+    d = describe(get_character(args.character, db), list(db.skeleton.names))
+    print(f"{d['character']}: {d['skeleton_joints']} skeleton joints -> {d['bodies']} bodies, {d['joints']} joints "
+          f"({d['hinges']} hinges), {d['mass_kg']} kg, shapes {d['shapes']}; dropped: {', '.join(d['dropped']) or '-'}")
+    if args.json:
+        _print_json(d)
+
+
 # -- shared set-up ---------------------------------------------------------------------------
 def _setup_threads(threads: int | None) -> int:
     import torch
@@ -319,10 +331,6 @@ def cmd_baseline_ppo(args: argparse.Namespace) -> None:
         return cfg
 
     out, cfg, char, ref = _prepare_run(args, lambda p: from_dict(yaml.safe_load(p.read_text())), fresh)
-    try:
-        cfg.validate()
-    except ValueError as e:
-        raise SupertrackError(str(e)) from None
     print(f"baseline ppo: {char.name} on {', '.join(ref.names)} ({ref.num_frames} frames), "
           f"{cfg.gym.characters} characters x {cfg.steps_per_update} steps an update; run folder {out}", flush=True)
     trainer = PPOTrainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
@@ -409,6 +417,12 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--units", choices=["m", "cm", "cmu", "inch"], help="BVH length units (default: detect)")
     ins.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ins.set_defaults(fn=cmd_data_inspect)
+    dc = data.add_parser("character", help="what the character builder makes of the data's skeleton")
+    dc.add_argument("data", help="data spec (file, folder, glob or name)")
+    dc.add_argument("--character", default="auto", help="character (default: by data)")
+    dc.add_argument("--units", choices=["m", "cm", "cmu", "inch"], help="BVH length units (default: detect)")
+    dc.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    dc.set_defaults(fn=cmd_data_character)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     bg = bench.add_parser("gym", help="gym samples/s against raw MuJoCo stepping")

@@ -65,6 +65,14 @@ def synthetic_clip(frames: int = 120, fps: float = 60.0, cyclic: bool = False) -
                 source_fps=fps)
 
 
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    """Put torch's thread count back after each test (trainers and CLI commands set it)."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def character():
     """The character built from the synthetic skeleton."""

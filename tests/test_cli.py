@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from supertrack.cli import main
 
@@ -50,14 +49,6 @@ def no_downloads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(empty))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     return empty
-
-
-@pytest.fixture(autouse=True)
-def keep_torch_threads():
-    """Put torch's thread count back after each test (the eval command sets it)."""
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_inspect_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]):

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import yaml
-
+from supertrack.learn.config import build
 from supertrack.learn.networks import NetConfig
 from supertrack.math.targets import ALPHA
 from supertrack.sim.gym import GymConfig
@@ -73,24 +70,9 @@ class PPOConfig:
                              f"batch ({self.batch})")
 
 
-def to_dict(cfg: PPOConfig) -> dict:
-    return dataclasses.asdict(cfg)
-
-
 def from_dict(d: dict) -> PPOConfig:
-    """Inverse of :func:`to_dict` (unknown keys are an error)."""
-    pol, cri, gym = d["policy"], d["critic"], d["gym"]
-    rest = {k: v for k, v in d.items() if k not in ("policy", "critic", "gym")}
-    return PPOConfig(
-        gym=GymConfig(**gym),
-        policy=ActorConfig(**{**pol, "net": NetConfig(**pol["net"])}),
-        critic=CriticConfig(**{**cri, "net": NetConfig(**cri["net"])}),
-        **rest,
-    )
-
-
-def save_yaml(cfg: PPOConfig, path: Path) -> None:
-    path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    """Inverse of :func:`supertrack.learn.config.to_dict` (unknown keys are an error)."""
+    return build(PPOConfig, d)
 
 
 def is_ppo(d: dict) -> bool:

@@ -22,16 +22,17 @@ from rsl_rl.models import MLPModel
 from rsl_rl.modules.distribution import GaussianDistribution
 from rsl_rl.storage import RolloutStorage
 
-from supertrack.baseline.config import PPOConfig, save_yaml, to_dict
+from supertrack.baseline.config import PPOConfig
 from supertrack.baseline.env import TrackingEnv
 from supertrack.baseline.reward import reward_scale
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
+from supertrack.learn.config import save_yaml, to_dict
 from supertrack.learn.features import Normalizer, fit_stats
 from supertrack.learn.networks import Policy
-from supertrack.learn.runlog import Budget, RunLog
+from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
@@ -54,9 +55,9 @@ def build_ppo(cfg: PPOConfig, env: TrackingEnv) -> PPO:
                      hidden_dims=[cfg.policy.net.units] * cfg.policy.net.layers, activation="elu",
                      distribution_cfg={"class_name": GaussianDistribution, "init_std": cfg.policy.noise,
                                        "learn_std": False})
-    # The first policy is plain PD towards the mocap, as with Stable-Baselines3's default
-    # initialisation of a PPO policy's last layer (gain 0.01); rsl_rl's default starts at offsets of
-    # ~0.9 (about 50 degrees a joint), from which the character falls at once.
+    # The first policy is close to plain PD towards the mocap, as with Stable-Baselines3's default
+    # initialisation of a PPO policy's last layer (gain 0.01); from rsl_rl's default the offsets
+    # start large and the characters fall at once.
     with torch.no_grad():
         actor.mlp.output_layer.weight.mul_(0.01)
         actor.mlp.output_layer.bias.zero_()
@@ -174,28 +175,19 @@ class PPOTrainer:
             self.progress("reward weights from the zero policy: " + " ".join(f"{k}={v:.3g}" for k, v in w.items()))
         obs = self.env.get_observations()
         self.alg.train_mode()
-        last_log = last_ckpt = time.time()
-        logged = {}
+
+        def step() -> dict:
+            nonlocal obs
+            obs, terms = self.iterate(obs)
+            if not all(math.isfinite(v) for v in terms.values()):
+                raise SupertrackError(f"iteration {self.iteration}: non-finite PPO losses {terms}; the last "
+                                      f"good checkpoint is in {self.out}")
+            return terms
+
         try:
-            while budget.running(self.iteration):
-                obs, logged = self.iterate(obs)
-                if not all(math.isfinite(v) for v in logged.values()):
-                    raise SupertrackError(f"iteration {self.iteration}: non-finite PPO losses {logged}; the last "
-                                          f"good checkpoint is in {self.out}")
-                now = time.time()
-                if now - last_log >= cfg.log_every_s:
-                    self._log(logged, budget)
-                    last_log = now
-                if now - last_ckpt >= cfg.checkpoint_every_s:
-                    self.save()
-                    last_ckpt = now
-        except KeyboardInterrupt:
-            self.progress("interrupted: saving the checkpoint")
+            logged = drive(budget, lambda: self.iteration, step, lambda t: self._log(t, budget), self.save,
+                           self.gym.close, cfg.log_every_s, cfg.checkpoint_every_s, self.progress)
         finally:
-            self.gym.close()
-            if logged:
-                self._log(logged, budget)
-            self.save()
             self.log.close()
         return {"iterations": self.iteration, "samples": self.samples,
                 "normalized_episode_length": self.env.normalized_episode_length, **logged}

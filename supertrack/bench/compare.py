@@ -10,6 +10,7 @@ again, so an interrupted comparison picks up where it stopped.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -106,5 +107,5 @@ def compare(data: str, minutes: float, seed: int, out: str | Path, episodes: int
         "ppo": {**evals["ppo"], "iterations": trained["ppo"]["iterations"], "samples": trained["ppo"]["samples"]},
         "ratio_supertrack_over_ppo": {k: ratio(st[k], ppo[k]) for k in RATIO_KEYS},
         "compare_png": str(png),
-        **machine_info(2),
+        **machine_info(os.cpu_count() or 1),
     }

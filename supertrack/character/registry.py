@@ -37,3 +37,21 @@ def get_character(name: str, db: Database) -> Character:
     if name not in CHARACTERS:
         raise SupertrackError(f"unknown character {name!r}; known: {['auto', *CHARACTERS]}")
     return CHARACTERS[name](db)
+
+
+def describe(character: Character, skeleton_names: list[str]) -> dict:
+    """What the builder made of a skeleton: bodies and joints kept, joints dropped, hinges, total
+    mass and shapes (counted from the character's MJCF)."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(character.mjcf)
+    shapes: dict[str, int] = {}
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] > 0:
+            kind = mujoco.mjtGeom(model.geom_type[g]).name.removeprefix("mjGEOM_").lower()
+            shapes[kind] = shapes.get(kind, 0) + 1
+    kept = set(character.body_names)
+    return {"character": character.name, "skeleton_joints": len(skeleton_names), "bodies": character.num_bodies,
+            "joints": character.num_joints, "hinges": int(character.hinge_mask.sum()),
+            "mass_kg": round(float(model.body_mass.sum()), 2), "shapes": shapes,
+            "dropped": [n for n in skeleton_names if n not in kept]}

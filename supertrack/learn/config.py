@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,23 +81,24 @@ def preset(name: str) -> TrainConfig:
     raise ValueError(f"unknown preset {name!r}; known: ['cpu', 'paper']")
 
 
-def to_dict(cfg: TrainConfig) -> dict:
+def to_dict(cfg) -> dict:
+    """Any config dataclass as nested dicts."""
     return dataclasses.asdict(cfg)
+
+
+def build(cls, d: dict):
+    """The config dataclass ``cls`` from nested dicts (inverse of :func:`to_dict`; unknown keys are an error)."""
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: build(hints[k], v) if dataclasses.is_dataclass(hints.get(k)) and isinstance(v, dict) else v
+                  for k, v in d.items()})
 
 
 def from_dict(d: dict) -> TrainConfig:
     """Inverse of :func:`to_dict` (unknown keys are an error)."""
-    wm, pol, gym = d["world_model"], d["policy"], d["gym"]
-    rest = {k: v for k, v in d.items() if k not in ("world_model", "policy", "gym")}
-    return TrainConfig(
-        gym=GymConfig(**gym),
-        world_model=WorldModelConfig(**{**wm, "net": NetConfig(**wm["net"])}),
-        policy=PolicyConfig(**{**pol, "net": NetConfig(**pol["net"])}),
-        **rest,
-    )
+    return build(TrainConfig, d)
 
 
-def save_yaml(cfg: TrainConfig, path: Path) -> None:
+def save_yaml(cfg, path: Path) -> None:
     path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 

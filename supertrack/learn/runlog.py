@@ -76,3 +76,33 @@ def _tensorboard(path: Path):
     except ImportError:  # tensorboard is a dependency; tolerate its absence in odd installs
         return None
     return SummaryWriter(str(path))
+
+
+def drive(budget: Budget, iteration, step, log, save, close, log_every_s: float, checkpoint_every_s: float,
+          progress=print, prepare=None) -> dict:
+    """The loop both trainers share: ``prepare()``, then ``step() -> terms`` while the budget lasts
+    (``iteration()`` tells where it is), ``log(terms)`` and ``save()`` on their cadences; on the way
+    out (budget spent, Ctrl-C or an error) ``close()``, a last log line and a checkpoint. Returns the
+    last terms."""
+    last_log = last_ckpt = time.time()
+    terms: dict = {}
+    try:
+        if prepare is not None:
+            prepare()
+        while budget.running(iteration()):
+            terms = step()
+            now = time.time()
+            if now - last_log >= log_every_s:
+                log(terms)
+                last_log = now
+            if now - last_ckpt >= checkpoint_every_s:
+                save()
+                last_ckpt = now
+    except KeyboardInterrupt:
+        progress("interrupted: saving the checkpoint")
+    finally:
+        close()
+        if terms:
+            log(terms)
+        save()
+    return terms

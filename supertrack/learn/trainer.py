@@ -24,7 +24,7 @@ from supertrack.learn.config import TrainConfig, save_yaml, to_dict
 from supertrack.learn.features import FeatureStats, Normalizer, fit_stats
 from supertrack.learn.losses import LossWeights, policy_frame, policy_loss, world_model_frame, world_model_loss
 from supertrack.learn.networks import Policy, WorldModel
-from supertrack.learn.runlog import Budget, RunLog
+from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
 
 
@@ -212,9 +212,8 @@ class Trainer:
         budget = Budget.start(minutes, iterations, self.iteration)
         self._t0 = budget.t0
         self.collector.start()
-        last_log = last_ckpt = time.time()
-        logged = {}
-        try:
+
+        def gather() -> None:
             self.progress(f"gathering {cfg.min_buffer_frames} frames before the first update...")
             while self.buffer.size < cfg.min_buffer_frames or not self.buffer.can_sample(cfg.policy.window):
                 self.collect()
@@ -222,28 +221,24 @@ class Trainer:
                 if time.time() > budget.deadline:
                     break
             self.collector.throttled = cfg.gym_steps_per_iteration > 0
-            while budget.running(self.iteration):
-                self.collector.allow()
-                self.collect()
-                logged = {**self.world_model_step(), **self.policy_step()}
-                self.iteration += 1
-                if self.iteration % max(1, cfg.policy_lag) == 0:
-                    self.collector.update_policy(self.models.policy, self.iteration)
-                now = time.time()
-                if now - last_log >= cfg.log_every_s:
-                    self._log(logged, budget)
-                    last_log = now
-                if now - last_ckpt >= cfg.checkpoint_every_s:
-                    self.save()
-                    last_ckpt = now
-        except KeyboardInterrupt:
-            self.progress("interrupted: saving the checkpoint")
-        finally:
+
+        def step() -> dict:
+            self.collector.allow()
+            self.collect()
+            terms = {**self.world_model_step(), **self.policy_step()}
+            self.iteration += 1
+            if self.iteration % max(1, cfg.policy_lag) == 0:
+                self.collector.update_policy(self.models.policy, self.iteration)
+            return terms
+
+        def close() -> None:
             self.collector.stop()
             self.gym.close()
-            if logged:
-                self._log(logged, budget)
-            self.save()
+
+        try:
+            logged = drive(budget, lambda: self.iteration, step, lambda t: self._log(t, budget), self.save,
+                           close, cfg.log_every_s, cfg.checkpoint_every_s, self.progress, prepare=gather)
+        finally:
             self.log.close()
         return {"iterations": self.iteration, "samples": self.samples,
                 "normalized_episode_length": self.normalized_episode_length, **logged}

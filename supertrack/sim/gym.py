@@ -103,22 +103,6 @@ class _Slots:
         return (x[..., :b].unflatten(-1, (self.bodies, 13)), x[..., b : 2 * b].unflatten(-1, (self.bodies, 13)),
                 x[..., 2 * b : 2 * b + 4 * j].unflatten(-1, (j, 4)), x[..., 2 * b + 4 * j :].unflatten(-1, (j, 3)))
 
-    @property
-    def sim(self) -> Tensor:
-        return self.split(self.rows)[0]
-
-    @property
-    def kin(self) -> Tensor:
-        return self.split(self.rows)[1]
-
-    @property
-    def target_rot(self) -> Tensor:
-        return self.split(self.rows)[2]
-
-    @property
-    def target_vel(self) -> Tensor:
-        return self.split(self.rows)[3]
-
 
 def pack_row(sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> Tensor:
     """One recorded frame per character, ``[N, D]`` in the layout of :class:`_Slots`."""
@@ -461,12 +445,7 @@ class StepMaths:
             rows = torch.arange(a, min(a + k, n))
             pad = torch.cat((rows, rows[:1].expand(k - rows.numel())))  # fixed shape: repeat the first row
             parts.append(_rows(self._place_fn(clip[pad], frame[pad]), rows.numel()))
-        if len(parts) == 1:
-            return parts[0]
-        nxt = [p[4] for p in parts]
-        return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
-                BodyState.cat([p[2] for p in parts]), BodyState.cat([p[3] for p in parts]),
-                (BodyState.cat([x[0] for x in nxt]), torch.cat([x[1] for x in nxt]), torch.cat([x[2] for x in nxt])))
+        return parts[0] if len(parts) == 1 else _cat(parts)
 
     def _targets(self, offsets: Tensor, k_rot: Tensor, k_vel: Tensor, sim: BodyState, kin: BodyState):
         c = self.kin.character
@@ -475,6 +454,14 @@ class StepMaths:
         target_vel = k_vel if self.cfg.target_velocity else torch.zeros_like(k_vel)
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
         return target_rot, target_vel, springs, dof_vel, pack_row(sim, kin, target_rot, target_vel)
+
+
+def _cat(parts: list):
+    """Concatenate the rows of like (nested) tuples of tensors and body states."""
+    first = parts[0]
+    if isinstance(first, tuple):
+        return tuple(_cat([p[i] for p in parts]) for i in range(len(first)))
+    return BodyState.cat(parts) if isinstance(first, BodyState) else torch.cat(parts)
 
 
 def _rows(out, m: int):

@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from supertrack.cli import main
 from supertrack.eval.run import open_run
@@ -16,13 +15,6 @@ SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 TINY = ["--set", "gym.characters=16", "--set", "gym.threads=1", "--set", "gym.compile=false",
         "--set", "samples_per_update=256", "--set", "batch=128", "--set", "calibration_steps=10",
         "--set", "threads=1"]
-
-
-@pytest.fixture(autouse=True)
-def keep_torch_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
 
 
 def last_json(capsys: pytest.CaptureFixture[str]) -> dict:

@@ -9,23 +9,16 @@ import pytest
 import torch
 import yaml
 
-from supertrack.baseline.config import PPOConfig, from_dict, is_ppo, to_dict
+from supertrack.baseline.config import PPOConfig, from_dict, is_ppo
 from supertrack.baseline.ppo import PPOTrainer, build_policy, copy_actor_into
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
+from supertrack.learn.config import to_dict
 from supertrack.learn.features import fit_stats
 from supertrack.math.targets import mask_hinges
 from supertrack.sim.gym import GymConfig
-
-
-@pytest.fixture(autouse=True)
-def keep_torch_threads():
-    """Put torch's thread count back after each test (the trainer sets it)."""
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
 
 
 def tiny_config(seed: int = 0) -> PPOConfig:

@@ -141,3 +141,20 @@ def test_deepmimic_humanoid_layout(monkeypatch: pytest.MonkeyPatch):
     assert int((m.geom_bodyid == elbow).sum()) == 2  # forearm and hand
     # The file's revolute axis is z in Y-up, which is -y in Z-up.
     assert np.allclose(ch.hinge_axes[ch.body_index("left_knee")].numpy(), [0.0, -1.0, 0.0], atol=1e-6)
+
+
+def test_describe_counts_what_the_builder_made(character):
+    """describe(): kept and dropped joints partition the skeleton; the shapes are the MJCF's geoms."""
+    import mujoco
+    from conftest import synthetic_skeleton
+
+    from supertrack.character.registry import describe
+
+    names = synthetic_skeleton().names
+    d = describe(character, names)
+    assert d["bodies"] == character.num_bodies and d["joints"] == character.num_joints
+    assert set(d["dropped"]) == set(names) - set(character.body_names)
+    assert d["skeleton_joints"] == len(names) and d["bodies"] + len(d["dropped"]) == len(names)
+    model = mujoco.MjModel.from_xml_string(character.mjcf)
+    assert sum(d["shapes"].values()) == int((model.geom_bodyid > 0).sum())
+    assert abs(d["mass_kg"] - float(model.body_mass.sum())) < 0.01 and d["mass_kg"] > 0

@@ -19,14 +19,6 @@ from supertrack.learn.networks import NetConfig
 from supertrack.learn.trainer import Trainer
 
 
-@pytest.fixture(autouse=True)
-def keep_torch_threads():
-    """Put torch's thread count back after each test (the Trainer sets it)."""
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
-
-
 def tiny_config(seed: int = 0) -> TrainConfig:
     """The cpu preset shrunk to run in seconds: 8 characters, 2 x 64 networks, small batches, no compile."""
     cfg = preset("cpu")

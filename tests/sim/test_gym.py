@@ -142,10 +142,11 @@ def test_policy_sees_state_and_next_reference_and_offsets_shape_targets(characte
     assert len(seen) == THREADS  # one call per shard
     for kin_next in seen:
         assert torch.allclose(kin_next.pos, once_ref.state.pos[51].expand_as(kin_next.pos))
-    rec = gym.shards[0].slots
+    slots = gym.shards[0].slots
+    rec_sim, _, rec_target_rot, _ = slots.split(slots.rows)
     expected = pd_targets(torch.full((18, 3), 0.1), once_ref.joint_rot[51], ALPHA)
-    assert torch.allclose(rec.target_rot[0, 0], expected, atol=1e-6)
-    assert torch.allclose(rec.sim[:, 0, :, :3], sim0[0])
+    assert torch.allclose(rec_target_rot[0, 0], expected, atol=1e-6)
+    assert torch.allclose(rec_sim[:, 0, :, :3], sim0[0])
 
 
 def test_zero_policy_gives_zero_offsets():
