@@ -47,3 +47,36 @@ class BodyState:
     def from_flat(x: Tensor) -> BodyState:
         """Inverse of :meth:`flat`."""
         return BodyState(x[..., 0:3], x[..., 3:6], x[..., 6:10], x[..., 10:13])
+
+
+@dataclass(frozen=True)
+class FrameLayout:
+    """One recorded frame ``(S, K, T)`` packed in a row of ``26 B + 7 J`` floats: S and K
+    (``B x 13`` each, as :meth:`BodyState.flat`), the target rotations (``J x 4``) and the target
+    velocities (``J x 3``) side by side, so that a frame is written or copied in one go."""
+
+    bodies: int
+    joints: int
+
+    @property
+    def width(self) -> int:
+        return 26 * self.bodies + 7 * self.joints
+
+    @property
+    def targets_at(self) -> int:
+        """Column where the targets start (after S and K)."""
+        return 26 * self.bodies
+
+    def pack(self, sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> Tensor:
+        """Rows ``[..., width]`` from ``S, K [..., B]``, ``target_rot [..., J, 4]``, ``target_vel [..., J, 3]``."""
+        return torch.cat((sim.flat().flatten(-2), kin.flat().flatten(-2), target_rot.flatten(-2),
+                          target_vel.flatten(-2)), dim=-1)
+
+    def split(self, rows: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Views of ``rows [..., width]``: ``(S [..., B, 13], K [..., B, 13], target_rot [..., J, 4],
+        target_vel [..., J, 3])`` (S and K flat, see :meth:`BodyState.from_flat`)."""
+        b, j = 13 * self.bodies, self.joints
+        body = (self.bodies, 13)
+        r = 2 * b + 4 * j  # where the target velocities start
+        return (rows[..., :b].unflatten(-1, body), rows[..., b : 2 * b].unflatten(-1, body),
+                rows[..., 2 * b : r].unflatten(-1, (j, 4)), rows[..., r:].unflatten(-1, (j, 3)))

@@ -1,9 +1,10 @@
 """``supertrack bench gym``: gym throughput against MuJoCo's own stepping, measured in one run.
 
-The gym runs the zero policy for the given time, buffer writes included. The baseline steps the
-very same models from the gym's current states with ``mujoco.rollout`` on a thread pool of the same
-size, 45 control steps (180 physics steps) per call, no Python in between, springs and forces held. Gym and baseline
-chunks alternate so that both see the same machine load; the ratio is gym / baseline.
+The gym runs the zero policy for the given time, buffer writes included (written in the gym's
+threads as episodes end, through ``Gym.step(on_episode=...)``). The baseline steps the very same
+models from the gym's current states with ``mujoco.rollout`` on a thread pool of the same size, 45
+control steps (180 physics steps) per call, no Python in between, springs and forces held. Gym and
+baseline chunks alternate so that both see the same machine load; the ratio is gym / baseline.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from mujoco import rollout
 
 from supertrack.bench.machine import machine_info
 from supertrack.learn.buffer import Buffer
-from supertrack.sim.gym import Gym, run_physics, zero_policy
+from supertrack.sim.gym import Episode, Gym, run_physics, zero_policy
 
 GYM_CHUNK = 90  # control steps of the gym between baseline chunks
 RAW_CHUNK = 45  # control steps of the baseline per chunk
@@ -53,14 +54,17 @@ def bench_gym(gym: Gym, seconds: float, buffer_frames: int = 150_000, progress=p
     gym.step(zero_policy, steps=10)  # warm-up
     gym_samples, gym_time, raw_samples, raw_time = 0, 0.0, 0, 0.0
     lengths: list[int] = []
+
+    def keep(episode: Episode) -> None:  # in the gym's threads, one at a time
+        buffer.add(episode)
+        lengths.append(episode.length - 1)
+
     n = gym.num_characters
     start = time.perf_counter()
     last_print = start
     while time.perf_counter() - start < seconds:
         t0 = time.perf_counter()
-        for ep in gym.step(zero_policy, steps=GYM_CHUNK):
-            buffer.add(ep)
-            lengths.append(ep.length - 1)
+        gym.step(zero_policy, steps=GYM_CHUNK, on_episode=keep)
         gym_time += time.perf_counter() - t0
         gym_samples += GYM_CHUNK * n
         s, t = raw.chunk(RAW_CHUNK)

@@ -120,6 +120,4 @@ def _restart_finished_clips(shard: GymShard, reference: Reference) -> None:
     """Put characters whose non-cyclic clip ended at a new random reference frame (clock runs on)."""
     ended = ~reference.cyclic[shard.clip] & (shard.t >= reference.clip_len[shard.clip] - 1)
     idx = torch.nonzero(ended).flatten()
-    if idx.numel():
-        clip, frame = shard.sample_starts(idx.numel())
-        shard.place(idx, clip, frame)
+    shard.reset(idx)

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from supertrack.sim.gym import Episode
-from supertrack.state import BodyState
+from supertrack.state import BodyState, FrameLayout
 
 
 @dataclass
@@ -34,19 +34,19 @@ class Window:
 class Buffer:
     """Frames of finished episodes in a ring of ``capacity`` frames (oldest overwritten first).
 
-    Every frame carries the id of its episode and its index in it; a window is valid when its first
-    and last rows carry the same id and indices ``W - 1`` apart, so sampled windows never cross an
-    episode boundary nor wrap around the ring.
+    Frames are stored packed, one row each (:class:`~supertrack.state.FrameLayout`), so adding an
+    episode is one copy (two where it wraps round the ring). Every frame carries the id of its
+    episode and its index in it; a window is valid when its first and last rows carry the same id
+    and indices ``W - 1`` apart, so sampled windows never cross an episode boundary nor wrap around
+    the ring.
     """
 
     def __init__(self, capacity: int, bodies: int, joints: int, seed: int = 0):
         if capacity < 2:
             raise ValueError("buffer capacity must be at least 2 frames")
         self.capacity = capacity
-        self.sim = torch.zeros(capacity, bodies, 13)
-        self.kin = torch.zeros(capacity, bodies, 13)
-        self.target_rot = torch.zeros(capacity, joints, 4)
-        self.target_vel = torch.zeros(capacity, joints, 3)
+        self.layout = FrameLayout(bodies, joints)
+        self.rows = torch.zeros(capacity, self.layout.width)
         self.episode = torch.full((capacity,), -1, dtype=torch.long)
         self.frame = torch.zeros(capacity, dtype=torch.long)  # index of each row within its episode
         self.head = 0  # next frame to write
@@ -55,16 +55,36 @@ class Buffer:
         self.frames_added = 0
         self.gen = torch.Generator().manual_seed(seed)
 
+    # Views of the stored frames: S, K ``[capacity, B, 13]`` (flat), targets ``[capacity, J, 4 | 3]``.
+    @property
+    def sim(self) -> Tensor:
+        return self.layout.split(self.rows)[0]
+
+    @property
+    def kin(self) -> Tensor:
+        return self.layout.split(self.rows)[1]
+
+    @property
+    def target_rot(self) -> Tensor:
+        return self.layout.split(self.rows)[2]
+
+    @property
+    def target_vel(self) -> Tensor:
+        return self.layout.split(self.rows)[3]
+
     def add(self, episode: Episode) -> None:
         """Append one episode's frames (an episode longer than the ring keeps its last frames)."""
-        n = min(episode.length, self.capacity)
-        rows = (self.head + torch.arange(n)) % self.capacity
-        self.sim[rows] = episode.sim.flat()[-n:]
-        self.kin[rows] = episode.kin.flat()[-n:]
-        self.target_rot[rows] = episode.target_rot[-n:]
-        self.target_vel[rows] = episode.target_vel[-n:]
-        self.episode[rows] = self.episodes_added
-        self.frame[rows] = torch.arange(episode.length - n, episode.length)
+        if episode.layout != self.layout:
+            raise ValueError(f"episode frames {episode.layout} do not fit this buffer's {self.layout}")
+        length = episode.length
+        n = min(length, self.capacity)
+        src = episode.rows[length - n :]
+        first = min(n, self.capacity - self.head)  # rows before the ring's end, the rest from row 0
+        for dst, part, frames in ((slice(self.head, self.head + first), src[:first], (length - n, length - n + first)),
+                                  (slice(0, n - first), src[first:], (length - n + first, length))):
+            self.rows[dst] = part
+            self.episode[dst] = self.episodes_added
+            self.frame[dst] = torch.arange(*frames)
         self.episodes_added += 1
         self.frames_added += n
         self.head = (self.head + n) % self.capacity
@@ -86,23 +106,19 @@ class Buffer:
             raise RuntimeError(f"no episode in the buffer holds a window of {window} frames yet")
         starts = valid[torch.randint(valid.numel(), (batch,), generator=self.gen)]
         rows = (starts[:, None] + torch.arange(window)) % self.capacity  # [N, W]
-        return Window(
-            sim=BodyState.from_flat(self.sim[rows]),
-            kin=BodyState.from_flat(self.kin[rows]),
-            target_rot=self.target_rot[rows],
-            target_vel=self.target_vel[rows],
-        )
+        sim, kin, target_rot, target_vel = self.layout.split(self.rows[rows])
+        return Window(sim=BodyState.from_flat(sim), kin=BodyState.from_flat(kin), target_rot=target_rot,
+                      target_vel=target_vel)
 
     def state_dict(self) -> dict:
-        keys = ("sim", "kin", "target_rot", "target_vel", "episode", "frame")
-        out = {k: getattr(self, k) for k in keys}
-        out.update(head=self.head, size=self.size, episodes_added=self.episodes_added,
-                   frames_added=self.frames_added, gen=self.gen.get_state())
-        return out
+        return {"rows": self.rows, "episode": self.episode, "frame": self.frame, "head": self.head,
+                "size": self.size, "episodes_added": self.episodes_added, "frames_added": self.frames_added,
+                "gen": self.gen.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in ("sim", "kin", "target_rot", "target_vel", "episode", "frame"):
-            getattr(self, k).copy_(state[k])
+        self.rows.copy_(state["rows"])
+        self.episode.copy_(state["episode"])
+        self.frame.copy_(state["frame"])
         self.head, self.size = int(state["head"]), int(state["size"])
         self.episodes_added, self.frames_added = int(state["episodes_added"]), int(state["frames_added"])
         self.gen.set_state(state["gen"])

@@ -38,7 +38,7 @@ from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import Reference
 from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
-from supertrack.state import BodyState
+from supertrack.state import BodyState, FrameLayout
 
 Policy = Callable[[BodyState, BodyState], Tensor]
 """``policy(S [N, B], K_next [N, B]) -> offsets [N, J, 3]``."""
@@ -68,46 +68,52 @@ class GymConfig:
 
 @dataclass
 class Episode:
-    """One finished episode of one character, ``L`` frames.
+    """One finished episode of one character, ``L`` frames packed as ``rows [L, width]``
+    (:class:`~supertrack.state.FrameLayout`); ``clip``: clip index; ``fell``: ended by a fall.
 
-    ``sim``/``kin``: ``[L, B, ...]``; ``target_rot [L, J, 4]``, ``target_vel [L, J, 3]`` (the last
-    frame's targets were never applied); ``clip``: clip index; ``fell``: ended by a fall.
+    Views: ``sim``/``kin`` ``[L, B]``, ``target_rot [L, J, 4]``, ``target_vel [L, J, 3]`` (the last
+    frame's targets were never applied: they repeat the ones before).
     """
 
-    sim: BodyState
-    kin: BodyState
-    target_rot: Tensor
-    target_vel: Tensor
+    rows: Tensor
+    layout: FrameLayout
     clip: int
     fell: bool
 
+    @staticmethod
+    def pack(sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor, clip: int, fell: bool) -> Episode:
+        layout = FrameLayout(sim.pos.shape[-2], target_rot.shape[-2])
+        return Episode(layout.pack(sim, kin, target_rot, target_vel), layout, clip, fell)
+
+    @property
+    def sim(self) -> BodyState:
+        return BodyState.from_flat(self.layout.split(self.rows)[0])
+
+    @property
+    def kin(self) -> BodyState:
+        return BodyState.from_flat(self.layout.split(self.rows)[1])
+
+    @property
+    def target_rot(self) -> Tensor:
+        return self.layout.split(self.rows)[2]
+
+    @property
+    def target_vel(self) -> Tensor:
+        return self.layout.split(self.rows)[3]
+
     @property
     def length(self) -> int:
-        return int(self.sim.pos.shape[0])
+        return int(self.rows.shape[0])
 
 
 @dataclass
 class _Slots:
-    """Per-character episode recordings, one packed row a frame: ``rows [N, max_len, D]`` holds
-    S and K (``B x 13`` each: pos, vel, rot, ang), target rotations (``J x 4``) and target
-    velocities (``J x 3``) side by side, so that recording a frame is one write."""
+    """Per-character episode recordings: ``rows [N, max_len, width]``, one packed frame a row
+    (:class:`~supertrack.state.FrameLayout`), and ``length [N]`` frames recorded so far."""
 
     rows: Tensor
-    bodies: int
-    joints: int
+    layout: FrameLayout
     length: Tensor
-
-    def split(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Views ``(S [..., B, 13], K [..., B, 13], target_rot [..., J, 4], target_vel [..., J, 3])`` of rows."""
-        b, j = 13 * self.bodies, self.joints
-        return (x[..., :b].unflatten(-1, (self.bodies, 13)), x[..., b : 2 * b].unflatten(-1, (self.bodies, 13)),
-                x[..., 2 * b : 2 * b + 4 * j].unflatten(-1, (j, 4)), x[..., 2 * b + 4 * j :].unflatten(-1, (j, 3)))
-
-
-def pack_row(sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> Tensor:
-    """One recorded frame per character, ``[N, D]`` in the layout of :class:`_Slots`."""
-    return torch.cat((sim.flat().flatten(-2), kin.flat().flatten(-2), target_rot.flatten(-2),
-                      target_vel.flatten(-2)), dim=-1)
 
 
 def _geom_lowest(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> float:
@@ -155,7 +161,7 @@ class GymShard:
         self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
         self._kd_dof = np.asarray(base.dof_damping, dtype=np.float64).copy()  # kd per dof
         self.gen = torch.Generator().manual_seed(seed)
-        self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2, 0  # see sample_starts
+        self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2 + ((),), 0  # see _take_starts
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
         self.done = self.fell = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
@@ -163,8 +169,8 @@ class GymShard:
         self._kin_now: BodyState | None = None  # the reference at each character's current frame
         self._next: tuple[BodyState, Tensor, Tensor] | None = None  # and at the next: (K, joint rot, joint vel)
         cap = (self.cfg.max_frames or 512) + 1
-        b, j = character.num_bodies, character.num_joints
-        self.slots = _Slots(torch.zeros(n, cap, 26 * b + 7 * j), b, j, torch.zeros(n, dtype=torch.long))
+        layout = self.maths.frame_layout
+        self.slots = _Slots(torch.zeros(n, cap, layout.width), layout, torch.zeros(n, dtype=torch.long))
         self._rows = torch.arange(n)
         self._ends = (torch.zeros(n, dtype=torch.bool),) * 4  # fell, clip end, capped, diverged (last step)
         self.turns: threading.Lock | None = None  # shared by a gym's shards: see exclusive()
@@ -172,30 +178,34 @@ class GymShard:
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
-    def sample_starts(self, count: int) -> tuple[Tensor, Tensor]:
-        """Random ``(clip, frame)`` starts, clips drawn by weight, frames uniform. ``[count]`` each.
+    def _take_starts(self, count: int) -> tuple[Tensor, Tensor, tuple]:
+        """The next ``count`` random starts: ``clip [count]``, ``frame [count]`` (clips drawn by
+        weight, frames uniform) and their placements (as :meth:`StepMaths.place` returns them).
 
-        Drawn ``START_POOL`` at a time (a step resets only a few characters), then handed out in order.
+        Starts are drawn ``START_POOL`` at a time and placed in one batch (a step resets only a few
+        characters), then handed out in order.
         """
         if self._pool_at + count > self._pool[0].numel():
             ref, m = self.ref, max(self.START_POOL, count)
             clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
             last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
             frame = (torch.rand(m, generator=self.gen) * last).long()
-            self._pool, self._pool_at = (clip, frame), 0
-        a, self._pool_at = self._pool_at, self._pool_at + count
-        return self._pool[0][a : a + count], self._pool[1][a : a + count]
+            self._pool, self._pool_at = (clip, frame, self.maths.place(clip, frame)), 0
+        rows, self._pool_at = slice(self._pool_at, self._pool_at + count), self._pool_at + count
+        clip, frame, placed = self._pool
+        return clip[rows], frame[rows], _rows(placed, rows)
 
     def reset(self, idx: Tensor) -> None:
         """Put characters ``idx`` at random reference starts, lifted clear of the floor."""
-        if idx.numel() == 0:
-            return
-        clip, frame = self.sample_starts(idx.numel())
-        self.place(idx, clip, frame)
+        if idx.numel():
+            self._put(idx, *self._take_starts(idx.numel()))
 
     def place(self, idx: Tensor, clip: Tensor, frame: Tensor) -> None:
         """Put characters ``idx`` in the reference pose of ``(clip, frame)``, lifted clear of the floor."""
-        qpos, qvel, fresh, kin, nxt = self.maths.place(clip, frame)
+        self._put(idx, clip, frame, self.maths.place(clip, frame))
+
+    def _put(self, idx: Tensor, clip: Tensor, frame: Tensor, placed: tuple) -> None:
+        qpos, qvel, fresh, kin, nxt = placed
         ids = idx.numpy()
         self.state[ids, 0] = 0.0
         self.state[ids, 1 : 1 + self.layout.nq] = qpos.numpy()
@@ -203,8 +213,8 @@ class GymShard:
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
-        if self.sim is None:  # every character, at construction
-            self.sim, self._kin_now, self._next = fresh, kin, nxt
+        if self.sim is None:  # every character, at construction (copies: the rows may be the pool's)
+            self.sim, self._kin_now, self._next = _each((fresh, kin, nxt), torch.clone)
             return
         for name in ("pos", "vel", "rot", "ang"):
             getattr(self.sim, name)[idx] = getattr(fresh, name)
@@ -326,13 +336,11 @@ class GymShard:
         s = self.slots
         n = s.length[idx]
         # Close each episode with its final state (its targets, never applied, repeat the last ones).
-        last_targets = s.rows[idx, n - 1, 26 * s.bodies :]
+        last_targets = s.rows[idx, n - 1, s.layout.targets_at :]
         s.rows[idx, n] = torch.cat((self.sim.flat()[idx].flatten(-2), kin.flat()[idx].flatten(-2), last_targets), -1)
-        episodes = []
-        for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(), strict=True):
-            sim, kin_k, target_rot, target_vel = s.split(s.rows[i, : k + 1].clone())
-            episodes.append(Episode(BodyState.from_flat(sim), BodyState.from_flat(kin_k), target_rot, target_vel,
-                                    clip=c, fell=f))
+        episodes = [Episode(s.rows[i, : k + 1].clone(), s.layout, c, f)
+                    for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(),
+                                          strict=True)]
         self.reset(idx)
         return episodes
 
@@ -371,15 +379,18 @@ class Gym:
     def num_characters(self) -> int:
         return self.cfg.characters
 
-    def step(self, policy: Policy = zero_policy, steps: int = 1) -> list[Episode]:
+    def step(self, policy: Policy = zero_policy, steps: int = 1,
+             on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
         """``steps`` control steps of every character; the episodes that finished, shard by shard.
 
         Shards run freely through their ``steps`` (no lockstep), so that one shard's Python work
-        overlaps another's physics.
+        overlaps another's physics. With ``on_episode``, each finished episode goes to it instead,
+        as soon as it ends: called from the shards' threads, in their turns, so never two at once,
+        and its work (a buffer write, say) overlaps the other shards' physics too.
         """
         if self.executor is None:
-            return _run_shard(self.shards[0], policy, steps)
-        futures = [self.executor.submit(_run_shard, s, policy, steps) for s in self.shards]
+            return _run_shard(self.shards[0], policy, steps, on_episode)
+        futures = [self.executor.submit(_run_shard, s, policy, steps, on_episode) for s in self.shards]
         return [ep for f in futures for ep in f.result()]
 
     def close(self) -> None:
@@ -409,6 +420,7 @@ class StepMaths:
         self.ref = ref
         self.lift = lift
         self.cfg = cfg
+        self.frame_layout = FrameLayout(kin.character.num_bodies, kin.character.num_joints)
         self.compiled = compile = cfg.compile
         wrap = (lambda f: torch.compile(f, dynamic=False)) if compile else (lambda f: f)
         self.advance = wrap(self._advance)
@@ -444,7 +456,7 @@ class StepMaths:
         for a in range(0, n, k):
             rows = torch.arange(a, min(a + k, n))
             pad = torch.cat((rows, rows[:1].expand(k - rows.numel())))  # fixed shape: repeat the first row
-            parts.append(_rows(self._place_fn(clip[pad], frame[pad]), rows.numel()))
+            parts.append(_rows(self._place_fn(clip[pad], frame[pad]), slice(rows.numel())))
         return parts[0] if len(parts) == 1 else _cat(parts)
 
     def _targets(self, offsets: Tensor, k_rot: Tensor, k_vel: Tensor, sim: BodyState, kin: BodyState):
@@ -453,7 +465,7 @@ class StepMaths:
         target_rot = pd_targets(offsets, k_rot, self.cfg.alpha)
         target_vel = k_vel if self.cfg.target_velocity else torch.zeros_like(k_vel)
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
-        return target_rot, target_vel, springs, dof_vel, pack_row(sim, kin, target_rot, target_vel)
+        return target_rot, target_vel, springs, dof_vel, self.frame_layout.pack(sim, kin, target_rot, target_vel)
 
 
 def _cat(parts: list):
@@ -464,18 +476,29 @@ def _cat(parts: list):
     return BodyState.cat(parts) if isinstance(first, BodyState) else torch.cat(parts)
 
 
-def _rows(out, m: int):
-    """The first ``m`` rows of every tensor in a (nested) tuple of tensors and body states."""
+def _each(out, fn):
+    """``fn`` applied to every tensor of a (nested) tuple of tensors and body states."""
     if isinstance(out, tuple):
-        return tuple(_rows(o, m) for o in out)
-    return out[:m]
+        return tuple(_each(o, fn) for o in out)
+    return out.map(fn) if isinstance(out, BodyState) else fn(out)
 
 
-def _run_shard(shard: GymShard, policy: Policy, steps: int) -> list[Episode]:
+def _rows(out, rows: slice):
+    """Rows ``rows`` (views) of every tensor in a (nested) tuple of tensors and body states."""
+    return _each(out, lambda t: t[rows])
+
+
+def _run_shard(shard: GymShard, policy: Policy, steps: int,
+               on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
     out: list[Episode] = []
     with shard.exclusive():
         for _ in range(steps):
-            out += shard.step(policy)
+            episodes = shard.step(policy)
+            if on_episode is None:
+                out += episodes
+            else:
+                for ep in episodes:
+                    on_episode(ep)
     return out
 
 

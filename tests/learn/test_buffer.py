@@ -9,7 +9,7 @@ import torch
 
 from supertrack.learn.buffer import Buffer
 from supertrack.sim.gym import Episode
-from supertrack.state import BodyState
+from supertrack.state import BodyState, FrameLayout
 
 B, J = 3, 2  # bodies, joints
 
@@ -26,7 +26,7 @@ def episode(eid: int, length: int) -> Episode:
     rot[..., 1] = torch.arange(length, dtype=torch.float32)[:, None]
     vel = torch.zeros(length, J, 3)
     vel[..., 0] = eid
-    return Episode(sim, kin, rot, vel, clip=0, fell=False)
+    return Episode.pack(sim, kin, rot, vel, clip=0, fell=False)
 
 
 def check_windows(buf: Buffer, batch: int, window: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -140,3 +140,27 @@ def test_state_dict_round_trip():
     buf.add(episode(3, 6))
     other.add(episode(3, 6))
     assert torch.equal(other.episode, buf.episode) and other.head == buf.head
+
+
+def test_episode_of_another_character_is_refused():
+    """An episode whose frames have another number of bodies or joints is a ValueError, naming both layouts."""
+    buf = Buffer(capacity=30, bodies=B, joints=J)
+    other = Episode.pack(BodyState.from_flat(torch.zeros(4, B + 1, 13)), BodyState.from_flat(torch.zeros(4, B + 1, 13)),
+                         torch.zeros(4, J + 1, 4), torch.zeros(4, J + 1, 3), clip=0, fell=False)
+    with pytest.raises(ValueError, match="do not fit"):
+        buf.add(other)
+    assert buf.size == 0
+
+
+def test_frames_pack_into_one_row_and_split_back():
+    """FrameLayout.pack puts S, K and the targets side by side; split gives the same values back as views."""
+    layout = FrameLayout(B, J)
+    sim, kin = (BodyState.from_flat(torch.randn(5, B, 13)) for _ in range(2))
+    rot, vel = torch.randn(5, J, 4), torch.randn(5, J, 3)
+    rows = layout.pack(sim, kin, rot, vel)
+    assert rows.shape == (5, layout.width) and layout.width == 26 * B + 7 * J
+    s, k, r, v = layout.split(rows)
+    assert torch.equal(s, sim.flat()) and torch.equal(k, kin.flat()) and torch.equal(r, rot) and torch.equal(v, vel)
+    assert torch.equal(rows[:, layout.targets_at :], torch.cat((rot.flatten(-2), vel.flatten(-2)), -1))
+    r[0, 0, 0] = 123.0  # a view: writes reach the row
+    assert rows[0, 2 * 13 * B] == 123.0

@@ -143,7 +143,7 @@ def test_policy_sees_state_and_next_reference_and_offsets_shape_targets(characte
     for kin_next in seen:
         assert torch.allclose(kin_next.pos, once_ref.state.pos[51].expand_as(kin_next.pos))
     slots = gym.shards[0].slots
-    rec_sim, _, rec_target_rot, _ = slots.split(slots.rows)
+    rec_sim, _, rec_target_rot, _ = slots.layout.split(slots.rows)
     expected = pd_targets(torch.full((18, 3), 0.1), once_ref.joint_rot[51], ALPHA)
     assert torch.allclose(rec_target_rot[0, 0], expected, atol=1e-6)
     assert torch.allclose(rec_sim[:, 0, :, :3], sim0[0])
@@ -227,6 +227,34 @@ def test_same_seed_gives_identical_episodes(character: Character, once_ref: Refe
         assert torch.equal(x.sim.flat(), y.sim.flat()) and torch.equal(x.kin.flat(), y.kin.flat())
         assert torch.equal(x.target_rot, y.target_rot) and torch.equal(x.target_vel, y.target_vel)
     assert not all(torch.equal(x.kin.pos[0], z.kin.pos[0]) for x, z in zip(a, c, strict=False))
+
+
+def test_on_episode_gets_each_episode_as_it_ends(character: Character, once_ref: Reference):
+    """With ``on_episode``, every finished episode goes to it (one call at a time) and step returns none;
+    they are the same episodes, in each shard's order, as a gym with the same seed returns."""
+    import threading
+
+    returned = make_gym(character, once_ref, max_frames=12, seed=5)
+    sunk = make_gym(character, once_ref, max_frames=12, seed=5)
+    got: list[Episode] = []
+    inside, overlaps = threading.Lock(), []
+
+    def sink(ep: Episode) -> None:
+        if not inside.acquire(blocking=False):
+            overlaps.append(ep)
+            return
+        got.append(ep)
+        inside.release()
+
+    try:
+        want = returned.step(steps=25)
+        assert sunk.step(steps=25, on_episode=sink) == []
+    finally:
+        returned.close()
+        sunk.close()
+    assert not overlaps and len(got) == len(want) >= N
+    key = lambda e: (e.clip, e.length, e.rows.sum().item())  # noqa: E731 (shards interleave their calls)
+    assert sorted(map(key, got)) == sorted(map(key, want))
 
 
 def test_gym_rejects_mismatched_rates(character: Character, cyclic_ref: Reference):
