@@ -51,9 +51,8 @@ class JointLayout:
 class Kinematics:
     """Forward kinematics and its inverse for one character, index tensors prepared once.
 
-    ``body_states(qpos [N, nq], qvel [N, nv]) -> BodyState [N, B]`` works level by level down the
-    tree (all bodies of one depth at once), so its cost grows with the tree's depth, not with its
-    number of bodies. ``joint_coordinates`` is the inverse for reference poses.
+    ``body_states(qpos [N, nq], qvel [N, nv]) -> BodyState [N, B]``; ``joint_coordinates`` is the
+    inverse for reference poses.
     """
 
     def __init__(self, character: Character):
@@ -61,53 +60,44 @@ class Kinematics:
         self.layout = lay = JointLayout.of(character)
         dofs = character.joint_dofs
         nb = character.num_bodies
-        self.parents = torch.tensor(character.body_parents)
+        if any(not 0 <= p < b for b, p in enumerate(character.body_parents) if b > 0):
+            raise ValueError(f"{character.name}: every body must come after its parent (MuJoCo's order), "
+                             f"got parents {character.body_parents}")
         self.ball = torch.tensor([b for b in range(1, nb) if dofs[b] == "ball"], dtype=torch.long)
         self.hinge = torch.tensor([b for b in range(1, nb) if dofs[b] == "hinge"], dtype=torch.long)
         qadr, vadr = torch.tensor(lay.qpos_adr), torch.tensor(lay.qvel_adr)
         self.ball_q = qadr[self.ball][:, None] + torch.arange(4)  # [nball, 4]
         self.ball_v = vadr[self.ball][:, None] + torch.arange(3)  # [nball, 3]
         self.hinge_q, self.hinge_v = qadr[self.hinge], vadr[self.hinge]
-        depth = [0] * nb
-        for b in range(1, nb):
-            depth[b] = depth[character.body_parents[b]] + 1
-        self.levels = [torch.tensor([b for b in range(nb) if depth[b] == d]) for d in range(1, max(depth) + 1)]
-        self.level_parents = [self.parents[lv] for lv in self.levels]
         self.identity_frames = bool((character.body_quat[1:] == torch.tensor([1.0, 0, 0, 0])).all())
 
     def body_states(self, qpos: Tensor, qvel: Tensor) -> BodyState:
-        """World body states from joint coordinates. ``qpos [N, nq]``, ``qvel [N, nv]`` -> ``[N, B]``."""
-        c = self.character
-        n, nb, dtype = qpos.shape[0], c.num_bodies, qpos.dtype
-        body_pos = c.body_pos.to(dtype)
-        local = torch.empty(n, nb, 4, dtype=dtype)  # joint rotation of each body
-        local_w = torch.empty(n, nb, 3, dtype=dtype)  # joint angular velocity, child frame
-        if self.ball.numel():
-            local[:, self.ball] = qpos[:, self.ball_q]
-            local_w[:, self.ball] = qvel[:, self.ball_v]
-        if self.hinge.numel():
-            axes = c.hinge_axes[self.hinge].to(dtype)
-            local[:, self.hinge] = quat_from_axis_angle(axes, qpos[:, self.hinge_q])
-            local_w[:, self.hinge] = axes * qvel[:, self.hinge_v, None]
-        if not self.identity_frames:
-            local = quat_mul(c.body_quat.to(dtype), local)
-        pos = torch.empty(n, nb, 3, dtype=dtype)
-        rot = torch.empty(n, nb, 4, dtype=dtype)
-        vel = torch.empty(n, nb, 3, dtype=dtype)
-        ang = torch.empty(n, nb, 3, dtype=dtype)
-        pos[:, 0] = qpos[:, 0:3]
-        rot[:, 0] = quat_normalize(qpos[:, 3:7])
-        vel[:, 0] = qvel[:, 0:3]
-        ang[:, 0] = quat_rotate(rot[:, 0], qvel[:, 3:6])
-        for bodies, p in zip(self.levels, self.level_parents, strict=True):
-            rp, xp, wp = rot[:, p], pos[:, p], ang[:, p]
-            r = quat_mul(rp, local[:, bodies])
-            x = xp + quat_rotate(rp, body_pos[bodies].expand(n, -1, -1))
-            rot[:, bodies] = r
-            pos[:, bodies] = x
-            ang[:, bodies] = wp + quat_rotate(r, local_w[:, bodies])
-            vel[:, bodies] = vel[:, p] + torch.linalg.cross(wp, x - xp, dim=-1)
-        return BodyState(pos, vel, rot, ang)
+        """World body states from joint coordinates. ``qpos [N, nq]``, ``qvel [N, nv]`` -> ``[N, B]``.
+
+        Body by body down the tree, each from its parent, stacked at the end: under ``torch.compile``
+        this is one loop over characters with no scatter into half-filled arrays.
+        """
+        c, lay = self.character, self.layout
+        dtype = qpos.dtype
+        body_pos, body_quat, axes = c.body_pos.to(dtype), c.body_quat.to(dtype), c.hinge_axes.to(dtype)
+        nb = c.num_bodies
+        pos, rot, vel, ang = [qpos[:, 0:3]], [quat_normalize(qpos[:, 3:7])], [qvel[:, 0:3]], []
+        ang.append(quat_rotate(rot[0], qvel[:, 3:6]))
+        for b in range(1, nb):
+            p, qa, va = c.body_parents[b], lay.qpos_adr[b], lay.qvel_adr[b]
+            if c.joint_dofs[b] == "ball":
+                local, local_w = qpos[:, qa : qa + 4], qvel[:, va : va + 3]  # child frame
+            else:
+                local, local_w = quat_from_axis_angle(axes[b], qpos[:, qa]), axes[b] * qvel[:, va : va + 1]
+            if not self.identity_frames:
+                local = quat_mul(body_quat[b].expand_as(local), local)
+            r = quat_mul(rot[p], local)
+            x = pos[p] + quat_rotate(rot[p], body_pos[b].expand_as(pos[p]))
+            rot.append(r)
+            pos.append(x)
+            ang.append(ang[p] + quat_rotate(r, local_w))
+            vel.append(vel[p] + torch.linalg.cross(ang[p], x - pos[p], dim=-1))
+        return BodyState(*(torch.stack(f, dim=1) for f in (pos, vel, rot, ang)))
 
     def joint_targets_to_q(self, joint_rot: Tensor, joint_vel: Tensor) -> tuple[Tensor, Tensor]:
         """The joints' part of ``qpos`` and ``qvel`` (root excluded): ``[N, nq - 7]``, ``[N, nv - 6]``."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import gc
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -39,6 +40,8 @@ from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import Reference
 from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
 from supertrack.state import BodyState, FrameLayout
+
+START_POOL = 1024  # random starts a shard draws and places at a time
 
 Policy = Callable[[BodyState, BodyState], Tensor]
 """``policy(S [N, B], K_next [N, B]) -> offsets [N, J, 3]``."""
@@ -133,8 +136,6 @@ class GymShard:
     """Characters tracking a :class:`Reference`, stepped in the calling thread; see the module
     docstring. :class:`Gym` runs one shard per thread."""
 
-    START_POOL = 1024  # random starts drawn at a time
-
     def __init__(self, character: Character, reference: Reference, config: GymConfig, characters: int,
                  seed: int, lift: Tensor | None = None, kinematics: Kinematics | None = None,
                  maths: StepMaths | None = None):
@@ -186,7 +187,7 @@ class GymShard:
         characters), then handed out in order.
         """
         if self._pool_at + count > self._pool[0].numel():
-            ref, m = self.ref, max(self.START_POOL, count)
+            ref, m = self.ref, max(START_POOL, count)
             clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
             last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
             frame = (torch.rand(m, generator=self.gen) * last).long()
@@ -369,6 +370,9 @@ class Gym:
                                     shard.slots.length)
                 shard.maths.targets(torch.zeros(n, j, 3), shard._next[1], torch.zeros(n, j, 3), shard.sim,
                                     shard._kin_now)
+            # The compiler leaves a great many long-lived objects behind; frozen, Python's full garbage
+            # collections (every few seconds of stepping) no longer walk them (~0.2 s each otherwise).
+            gc.freeze()
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
         if k > 1:
             turns = threading.Lock()
@@ -409,11 +413,12 @@ class StepMaths:
       targets, their joint-coordinate form, and the frame's packed record row;
     - ``place(clip, frame) -> (qpos, qvel, S, K, (K_next, rot, vel))``: a reference pose lifted clear
       of the floor, as MuJoCo state and as body states, with the reference there and one frame on.
-      Compiled, it runs in blocks of ``PLACE_BLOCK`` characters (padded) so that the few resets of a
-      step are one small fixed-shape call.
-    """
+      Compiled, it runs in blocks of ``START_POOL`` characters (padded): one fixed-shape call places
+      a shard's whole pool of starts.
 
-    PLACE_BLOCK = 8
+    All three run without autograd (the gym never needs gradients), so that they are compiled once,
+    whether called from a step or from set-up code.
+    """
 
     def __init__(self, kin: Kinematics, ref: Reference, lift: Tensor, cfg: GymConfig):
         self.kin = kin
@@ -422,7 +427,7 @@ class StepMaths:
         self.cfg = cfg
         self.frame_layout = FrameLayout(kin.character.num_bodies, kin.character.num_joints)
         self.compiled = compile = cfg.compile
-        wrap = (lambda f: torch.compile(f, dynamic=False)) if compile else (lambda f: f)
+        wrap = (lambda f: torch.no_grad()(torch.compile(f, dynamic=False))) if compile else torch.no_grad()
         self.advance = wrap(self._advance)
         self.targets = wrap(self._targets)
         self._place_fn = wrap(self._place)
@@ -451,7 +456,7 @@ class StepMaths:
         """See the class docstring; ``clip``, ``frame``: ``[N]``."""
         if not self.compiled:
             return self._place(clip, frame)
-        n, k = clip.numel(), self.PLACE_BLOCK
+        n, k = clip.numel(), START_POOL
         parts = []
         for a in range(0, n, k):
             rows = torch.arange(a, min(a + k, n))

@@ -11,7 +11,7 @@ from conftest import synthetic_clip
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference, build_reference
 from supertrack.math.targets import ALPHA, pd_targets
-from supertrack.sim.gym import Episode, Gym, GymConfig, zero_policy
+from supertrack.sim.gym import START_POOL, Episode, Gym, GymConfig, zero_policy
 from supertrack.state import BodyState
 
 N = 8  # characters
@@ -281,10 +281,11 @@ def test_compiled_steps_match_eager(character: Character, once_ref: Reference):
         eager, compiled = (g.shards[0] for g in gyms)
         assert torch.allclose(eager.sim.pos, compiled.sim.pos, atol=1e-4)
         assert torch.allclose(eager.kin_next.pos, compiled.kin_next.pos)
-        # Placing more characters than one compiled block (8) at once.
-        clip, frame = torch.zeros(11, dtype=torch.long), torch.arange(11) * 9
-        for x, y in zip(eager.maths.place(clip, frame)[:2], compiled.maths.place(clip, frame)[:2], strict=True):
-            assert x.shape == y.shape == (11, x.shape[1]) and torch.allclose(x, y, atol=1e-6)
+        # Placing a few characters, and more than one compiled block (START_POOL) at once.
+        for n in (3, START_POOL + 5):
+            clip, frame = torch.zeros(n, dtype=torch.long), torch.arange(n) % 100
+            for x, y in zip(eager.maths.place(clip, frame)[:2], compiled.maths.place(clip, frame)[:2], strict=True):
+                assert x.shape == y.shape == (n, x.shape[1]) and torch.allclose(x, y, atol=1e-6)
     finally:
         for g in gyms:
             g.close()
