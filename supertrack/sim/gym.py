@@ -173,7 +173,7 @@ class GymShard:
         layout = self.maths.frame_layout
         self.slots = _Slots(torch.zeros(n, cap, layout.width), layout, torch.zeros(n, dtype=torch.long))
         self._rows = torch.arange(n)
-        self._ends = (torch.zeros(n, dtype=torch.bool),) * 4  # fell, clip end, capped, diverged (last step)
+        self._ends = (torch.zeros(n, dtype=torch.bool),) * 4  # done, fell, failed, timed out (last step)
         self.turns: threading.Lock | None = None  # shared by a gym's shards: see exclusive()
         self._holding = False
         self.reset(torch.arange(n))
@@ -327,10 +327,8 @@ class GymShard:
 
     def _finish(self, kin: BodyState) -> list[Episode]:
         """End episodes that are over, hand them out, and reset those characters."""
-        fell, clip_end, capped, diverged = self._ends
-        done = fell | clip_end | capped | diverged
-        # Who ended this step: ``fell`` (or diverged) is a failure, ``timed_out`` the clip or cap.
-        self.done, self.fell, self.timed_out = done, fell | diverged, (clip_end | capped) & ~(fell | diverged)
+        done, fell, self.fell, self.timed_out = self._ends  # self.fell: fell or diverged
+        self.done = done
         idx = torch.nonzero(done).flatten()
         if idx.numel() == 0:
             return []
@@ -338,7 +336,7 @@ class GymShard:
         n = s.length[idx]
         # Close each episode with its final state (its targets, never applied, repeat the last ones).
         last_targets = s.rows[idx, n - 1, s.layout.targets_at :]
-        s.rows[idx, n] = torch.cat((self.sim.flat()[idx].flatten(-2), kin.flat()[idx].flatten(-2), last_targets), -1)
+        s.rows[idx, n] = torch.cat((self.sim[idx].flat().flatten(-2), kin[idx].flat().flatten(-2), last_targets), -1)
         episodes = [Episode(s.rows[i, : k + 1].clone(), s.layout, c, f)
                     for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(),
                                           strict=True)]
@@ -407,8 +405,8 @@ class StepMaths:
 
     - ``advance(qpos, qvel, clip, t, head_z, length) -> (S, K, joint_rot, joint_vel, ends)``: the
       state after physics, the reference at ``t + 1`` (what the next control step tracks), and who
-      ended (``ends``: fell, clip end, capped, diverged, each ``[N]``) given the tracked reference's
-      head height and the episode lengths;
+      ended given the tracked reference's head height and the episode lengths (``ends``: done,
+      fell, failed = fell or diverged, timed out = clip end or cap and not failed; each ``[N]``);
     - ``targets(offsets, k_rot, k_vel, S, K) -> (target_rot, target_vel, springs, dof_vel, row)``: PD
       targets, their joint-coordinate form, and the frame's packed record row;
     - ``place(clip, frame) -> (qpos, qvel, S, K, (K_next, rot, vel))``: a reference pose lifted clear
@@ -442,7 +440,9 @@ class StepMaths:
         clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
         capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fell)
         diverged = ~torch.isfinite(sim.pos).all(-1).all(-1)
-        return (sim, *ref.lookup(clip, t + 1), (fell, clip_end, capped, diverged))
+        failed = fell | diverged
+        timed_out = (clip_end | capped) & ~failed
+        return (sim, *ref.lookup(clip, t + 1), (failed | timed_out, fell, failed, timed_out))
 
     def _place(self, clip: Tensor, frame: Tensor):
         kin, jrot, jvel = self.ref.lookup(clip, frame)
