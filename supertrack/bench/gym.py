@@ -2,10 +2,9 @@
 
 The gym runs the zero policy for the given time, buffer writes included (written in the gym's
 threads as episodes end, through ``Gym.step(on_episode=...)``). The baseline steps the very same
-models from the gym's current states with ``mujoco.rollout`` on a thread pool of the same size, 15
-control steps (60 physics steps) per call, no Python in between, springs and forces held. Gym and
-baseline chunks (about 0.4 s and 0.15 s) alternate so that both see the same machine load, which
-on a shared machine changes from second to second; the ratio is gym / baseline.
+models from the gym's current states with ``mujoco.rollout`` on a thread pool of the same size, 45
+control steps (180 physics steps) per call, no Python in between, springs and forces held. Gym and
+baseline chunks alternate so that both see the same machine load; the ratio is gym / baseline.
 """
 
 from __future__ import annotations
@@ -21,8 +20,8 @@ from supertrack.bench.machine import machine_info
 from supertrack.learn.buffer import Buffer
 from supertrack.sim.gym import Episode, Gym, run_physics, zero_policy
 
-GYM_CHUNK = 30  # control steps of the gym between baseline chunks
-RAW_CHUNK = 15  # control steps of the baseline per chunk
+GYM_CHUNK = 90  # control steps of the gym between baseline chunks
+RAW_CHUNK = 45  # control steps of the baseline per chunk
 
 
 class RawPhysics:
