@@ -98,6 +98,9 @@ def cmd_bench_gym(args: argparse.Namespace) -> None:
     print(f"gym {result['samples_per_s']:,.0f} samples/s, raw MuJoCo {result['raw_physics_samples_per_s']:,.0f}"
           f" samples/s, ratio {result['ratio']:.3f}, zero-policy normalised episode length "
           f"{result['normalized_episode_length']}")
+    t = result["shard_ms_per_step"]
+    print(f"a shard's step: {t['python']:.2f} ms Python, {t['physics']:.2f} ms MuJoCo, {t['waiting']:.2f} ms waiting "
+          "for its turn")
     if args.json:
         _print_json(result)
 

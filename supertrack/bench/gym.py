@@ -1,7 +1,8 @@
 """``supertrack bench gym``: gym throughput against MuJoCo's own stepping, measured in one run.
 
 The gym runs the zero policy for the given time, buffer writes included (written in the gym's
-threads as episodes end, through ``Gym.step(on_episode=...)``). The baseline steps the very same
+threads as episodes end, through ``Gym.step(on_episode=...)``); ``shard_ms_per_step`` says where a
+shard's step went (its Python, MuJoCo, waiting for its turn). The baseline steps the very same
 models from the gym's current states with ``mujoco.rollout`` on a thread pool of the same size, 45
 control steps (180 physics steps) per call, no Python in between, springs and forces held. Gym and
 baseline chunks alternate so that both see the same machine load; the ratio is gym / baseline.
@@ -18,7 +19,7 @@ from mujoco import rollout
 
 from supertrack.bench.machine import machine_info
 from supertrack.learn.buffer import Buffer
-from supertrack.sim.gym import Episode, Gym, run_physics, zero_policy
+from supertrack.sim.gym import Episode, Gym, ShardClock, run_physics, zero_policy
 
 GYM_CHUNK = 90  # control steps of the gym between baseline chunks
 RAW_CHUNK = 45  # control steps of the baseline per chunk
@@ -52,6 +53,8 @@ def bench_gym(gym: Gym, seconds: float, buffer_frames: int = 150_000, progress=p
     buffer = Buffer(buffer_frames, gym.character.num_bodies, gym.character.num_joints)
     raw = RawPhysics(gym)
     gym.step(zero_policy, steps=10)  # warm-up
+    for shard in gym.shards:
+        shard.clock = ShardClock()
     gym_samples, gym_time, raw_samples, raw_time = 0, 0.0, 0, 0.0
     lengths: list[int] = []
 
@@ -90,5 +93,13 @@ def bench_gym(gym: Gym, seconds: float, buffer_frames: int = 150_000, progress=p
         "episodes": len(lengths),
         "buffer_frames": buffer.size,
         "seconds": round(gym_time + raw_time, 1),
+        "shard_ms_per_step": _shard_times(gym),
         **machine_info(gym.cfg.threads),
     }
+
+
+def _shard_times(gym: Gym) -> dict:
+    """A shard's step on average, in ms: its Python, its physics, and its waits for a turn."""
+    clocks = [s.clock for s in gym.shards]
+    steps = sum(c.steps for c in clocks)
+    return {k: round(sum(getattr(c, k) for c in clocks) / steps * 1e3, 3) for k in ("python", "physics", "waiting")}

@@ -25,6 +25,7 @@ import contextlib
 import copy
 import gc
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -110,6 +111,21 @@ class Episode:
 
 
 @dataclass
+class ShardClock:
+    """Where a shard's time went, summed over its steps (seconds): in MuJoCo (``physics``), waiting
+    for its turn after physics (``waiting``), and everything else, its Python (``python``)."""
+
+    steps: int = 0
+    total: float = 0.0
+    physics: float = 0.0
+    waiting: float = 0.0
+
+    @property
+    def python(self) -> float:
+        return self.total - self.physics - self.waiting
+
+
+@dataclass
 class _Slots:
     """Per-character episode recordings: ``rows [N, max_len, width]``, one packed frame a row
     (:class:`~supertrack.state.FrameLayout`), and ``length [N]`` frames recorded so far."""
@@ -176,6 +192,7 @@ class GymShard:
         self._ends = (torch.zeros(n, dtype=torch.bool),) * 4  # done, fell, failed, timed out (last step)
         self.turns: threading.Lock | None = None  # shared by a gym's shards: see exclusive()
         self._holding = False
+        self.clock = ShardClock()  # filled by Gym.step
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
@@ -312,11 +329,15 @@ class GymShard:
         """``substeps`` physics steps of every character, in MuJoCo's thread pool."""
         if self._holding:
             self.turns.release()
+        t0 = time.perf_counter()
         try:
             run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
         finally:
+            t1 = time.perf_counter()
             if self._holding:
                 self.turns.acquire()
+            self.clock.physics += t1 - t0
+            self.clock.waiting += time.perf_counter() - t1
         self.state[:] = self._out[:, -1]
 
     def _record(self, row: Tensor) -> None:
@@ -496,7 +517,9 @@ def _rows(out, rows: slice):
 def _run_shard(shard: GymShard, policy: Policy, steps: int,
                on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
     out: list[Episode] = []
+    t0 = time.perf_counter()
     with shard.exclusive():
+        shard.clock.waiting += time.perf_counter() - t0  # for the first turn
         for _ in range(steps):
             episodes = shard.step(policy)
             if on_episode is None:
@@ -504,6 +527,8 @@ def _run_shard(shard: GymShard, policy: Policy, steps: int,
             else:
                 for ep in episodes:
                     on_episode(ep)
+    shard.clock.total += time.perf_counter() - t0
+    shard.clock.steps += steps
     return out
 
 
