@@ -100,7 +100,7 @@ def cmd_bench_gym(args: argparse.Namespace) -> None:
           f"{result['normalized_episode_length']}")
     t = result["shard_ms_per_step"]
     print(f"a shard's step: {t['python']:.2f} ms Python, {t['physics']:.2f} ms MuJoCo, {t['waiting']:.2f} ms waiting "
-          "for its turn")
+          f"for its turn, {t['idle']:.2f} ms idle while the other shard finished")
     if args.json:
         _print_json(result)
 

@@ -2,7 +2,8 @@
 
 The gym runs the zero policy for the given time, buffer writes included (written in the gym's
 threads as episodes end, through ``Gym.step(on_episode=...)``); ``shard_ms_per_step`` says where a
-shard's step went (its Python, MuJoCo, waiting for its turn). The baseline steps the very same
+shard's step went (its Python, MuJoCo, waiting for its turn, idle at the end of a ``Gym.step``
+while the other shard finishes). The baseline steps the very same
 models from the gym's current states with ``mujoco.rollout`` on a thread pool of the same size, 45
 control steps (180 physics steps) per call, no Python in between, springs and forces held. Gym and
 baseline chunks alternate so that both see the same machine load; the ratio is gym / baseline.
@@ -93,13 +94,16 @@ def bench_gym(gym: Gym, seconds: float, buffer_frames: int = 150_000, progress=p
         "episodes": len(lengths),
         "buffer_frames": buffer.size,
         "seconds": round(gym_time + raw_time, 1),
-        "shard_ms_per_step": _shard_times(gym),
+        "shard_ms_per_step": _shard_times(gym, gym_time),
         **machine_info(gym.cfg.threads),
     }
 
 
-def _shard_times(gym: Gym) -> dict:
-    """A shard's step on average, in ms: its Python, its physics, and its waits for a turn."""
+def _shard_times(gym: Gym, gym_time: float) -> dict:
+    """A shard's step on average, in ms: its Python, its physics, its waits for a turn, and the time
+    it sat idle while ``Gym.step`` waited for the other shards to finish their steps."""
     clocks = [s.clock for s in gym.shards]
     steps = sum(c.steps for c in clocks)
-    return {k: round(sum(getattr(c, k) for c in clocks) / steps * 1e3, 3) for k in ("python", "physics", "waiting")}
+    out = {k: round(sum(getattr(c, k) for c in clocks) / steps * 1e3, 3) for k in ("python", "physics", "waiting")}
+    out["idle"] = round(sum(gym_time - c.total for c in clocks) / steps * 1e3, 3)
+    return out
