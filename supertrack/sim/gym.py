@@ -27,7 +27,7 @@ import gc
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import mujoco
@@ -112,8 +112,9 @@ class Episode:
 
 @dataclass
 class ShardClock:
-    """Where a shard's time went, summed over its steps (seconds): in MuJoCo (``physics``), waiting
-    for its turn after physics (``waiting``), and everything else, its Python (``python``)."""
+    """Where a shard's time went in ``Gym.step``, summed over its steps (seconds): in MuJoCo
+    (``physics``), waiting for its turn (``waiting``), and everything else, its Python (``python``,
+    ``on_episode`` included)."""
 
     steps: int = 0
     total: float = 0.0
@@ -193,6 +194,7 @@ class GymShard:
         self.turns: threading.Lock | None = None  # shared by a gym's shards: see exclusive()
         self._holding = False
         self.clock = ShardClock()  # filled by Gym.step
+        self.last_physics = (0.0, 0.0)  # seconds of the last physics call: in MuJoCo, waiting for the turn
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
@@ -336,8 +338,7 @@ class GymShard:
             t1 = time.perf_counter()
             if self._holding:
                 self.turns.acquire()
-            self.clock.physics += t1 - t0
-            self.clock.waiting += time.perf_counter() - t1
+            self.last_physics = (t1 - t0, time.perf_counter() - t1)  # in MuJoCo, then waiting for the turn
         self.state[:] = self._out[:, -1]
 
     def _record(self, row: Tensor) -> None:
@@ -391,6 +392,8 @@ class Gym:
                                     shard._kin_now)
             # The compiler leaves a great many long-lived objects behind; frozen, Python's full garbage
             # collections (every few seconds of stepping) no longer walk them (~0.2 s each otherwise).
+            # Collected first, so that no garbage is frozen with them (freezing is for the process).
+            gc.collect()
             gc.freeze()
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
         if k > 1:
@@ -409,11 +412,14 @@ class Gym:
         Shards run freely through their ``steps`` (no lockstep), so that one shard's Python work
         overlaps another's physics. With ``on_episode``, each finished episode goes to it instead,
         as soon as it ends: called from the shards' threads, in their turns, so never two at once,
-        and its work (a buffer write, say) overlaps the other shards' physics too.
+        without autograd, and its work (a buffer write, say) overlaps the other shards' physics too.
+        If a shard fails (its policy or ``on_episode`` raises), the others finish their steps before
+        the error is raised.
         """
         if self.executor is None:
             return _run_shard(self.shards[0], policy, steps, on_episode)
         futures = [self.executor.submit(_run_shard, s, policy, steps, on_episode) for s in self.shards]
+        wait(futures)  # all of them, also when one fails: no shard is left running
         return [ep for f in futures for ep in f.result()]
 
     def close(self) -> None:
@@ -517,18 +523,23 @@ def _rows(out, rows: slice):
 def _run_shard(shard: GymShard, policy: Policy, steps: int,
                on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
     out: list[Episode] = []
+    clock = shard.clock
     t0 = time.perf_counter()
-    with shard.exclusive():
-        shard.clock.waiting += time.perf_counter() - t0  # for the first turn
+    with torch.no_grad(), shard.exclusive():
+        clock.waiting += time.perf_counter() - t0  # for the first turn
         for _ in range(steps):
             episodes = shard.step(policy)
+            clock.physics += shard.last_physics[0]
+            clock.waiting += shard.last_physics[1]
+            clock.steps += 1
             if on_episode is None:
                 out += episodes
             else:
                 for ep in episodes:
                     on_episode(ep)
-    shard.clock.total += time.perf_counter() - t0
-    shard.clock.steps += steps
+            now = time.perf_counter()
+            clock.total += now - t0
+            t0 = now
     return out
 
 

@@ -257,6 +257,50 @@ def test_on_episode_gets_each_episode_as_it_ends(character: Character, once_ref:
     assert sorted(map(key, got)) == sorted(map(key, want))
 
 
+def test_a_failing_on_episode_leaves_no_shard_running(character: Character, once_ref: Reference):
+    """When on_episode raises in one shard's thread, step raises only after every shard has finished its
+    steps: nothing calls on_episode afterwards, and the episodes run without autograd."""
+    import threading
+    import time
+
+    gym = make_gym(character, once_ref, max_frames=12, seed=5)
+    first = gym.shards[0]
+    calls: list[float] = []
+    grad: list[bool] = []
+
+    def sink(ep: Episode) -> None:
+        calls.append(time.perf_counter())
+        grad.append(torch.is_grad_enabled())
+        if threading.current_thread().name.endswith("_0") and ep.clip == 0 and len(calls) > 2:
+            raise RuntimeError("sink failed")
+
+    try:
+        with pytest.raises(RuntimeError, match="sink failed"):
+            gym.step(steps=60, on_episode=sink)
+        raised = time.perf_counter()
+        time.sleep(0.2)
+        assert all(t <= raised for t in calls), "a shard went on stepping after step raised"
+        assert grad and not any(grad)
+        assert first.clock.steps <= 60
+    finally:
+        gym.close()
+
+
+def test_shard_clocks_count_only_gym_steps(character: Character, cyclic_ref: Reference):
+    """A shard stepped directly (as evaluation does) leaves its clock alone; Gym.step fills it."""
+    gym = make_gym(character, cyclic_ref)
+    try:
+        shard = gym.shards[0]
+        shard.step()
+        shard.advance()
+        assert shard.clock.steps == 0 and shard.clock.physics == 0.0
+        gym.step(steps=3)
+        c = shard.clock
+        assert c.steps == 3 and c.physics > 0 and c.python > 0 and c.waiting >= 0
+    finally:
+        gym.close()
+
+
 def test_gym_rejects_mismatched_rates(character: Character, cyclic_ref: Reference):
     """Physics step times substeps must equal the reference frame time (2 x 1/240 s is not 1/60 s)."""
     with pytest.raises(ValueError, match="substeps"):
