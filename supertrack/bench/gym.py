@@ -101,7 +101,8 @@ def bench_gym(gym: Gym, seconds: float, buffer_frames: int = 150_000, progress=p
 
 def _shard_times(gym: Gym, gym_time: float) -> dict:
     """A shard's step on average, in ms: its Python, its physics, its waits for a turn, and the time
-    it sat idle while ``Gym.step`` waited for the other shards to finish their steps."""
+    its thread sat idle while ``Gym.step`` waited for the other shards to finish their steps (its
+    core then helps with the last shard's physics)."""
     clocks = [s.clock for s in gym.shards]
     steps = sum(c.steps for c in clocks)
     out = {k: round(sum(getattr(c, k) for c in clocks) / steps * 1e3, 3) for k in ("python", "physics", "waiting")}

@@ -28,7 +28,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -127,6 +127,18 @@ class ShardClock:
 
 
 @dataclass
+class _Tail:
+    """The end of a ``Gym.step``: once every other shard is done with its steps, the last one steps
+    its physics on a pool of all the gym's threads (MuJoCo hands out chunks of models as threads
+    free up), instead of leaving those threads idle while a core the machine slowed catches up."""
+
+    pool: rollout.Rollout
+    datas: list  # an MjData per pool thread
+    running: int = 0  # shards still in their steps
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+@dataclass
 class _Slots:
     """Per-character episode recordings: ``rows [N, max_len, width]``, one packed frame a row
     (:class:`~supertrack.state.FrameLayout`), and ``length [N]`` frames recorded so far."""
@@ -195,6 +207,7 @@ class GymShard:
         self._holding = False
         self.clock = ShardClock()  # filled by Gym.step
         self.last_physics = (0.0, 0.0)  # seconds of the last physics call: in MuJoCo, waiting for the turn
+        self.tail: _Tail | None = None  # set by Gym: see _Tail
         self.reset(torch.arange(n))
 
     # -- set-up ------------------------------------------------------------------------------
@@ -333,7 +346,12 @@ class GymShard:
             self.turns.release()
         t0 = time.perf_counter()
         try:
-            run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
+            tail = self.tail
+            if tail is not None and tail.running == 1:  # the other shards are done: all threads for this one
+                run_physics(tail.pool, self.models, tail.datas, self.state, self._control, self._out, self._sensor,
+                            len(tail.datas))
+            else:
+                run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
         finally:
             t1 = time.perf_counter()
             if self._holding:
@@ -369,7 +387,8 @@ class GymShard:
 class Gym:
     """``config.characters`` characters in ``config.threads`` shards, each stepped by its own thread
     (MuJoCo releases the GIL while it steps, so one shard's physics runs while another's Python
-    does its bookkeeping). ``step(policy)`` steps all of them and returns the finished episodes.
+    does its bookkeeping). ``step(policy)`` steps all of them and returns the finished episodes;
+    the shard still stepping when the others are done runs its physics on all threads (``_Tail``).
     """
 
     def __init__(self, character: Character, reference: Reference, config: GymConfig | None = None):
@@ -396,10 +415,12 @@ class Gym:
             gc.collect()
             gc.freeze()
         self.executor = ThreadPoolExecutor(max_workers=k) if k > 1 else None
+        self.tail = _Tail(rollout.Rollout(nthread=k), [mujoco.MjData(first.model) for _ in range(k)]) if k > 1 else None
         if k > 1:
             turns = threading.Lock()
             for shard in self.shards:
                 shard.turns = turns
+                shard.tail = self.tail
 
     @property
     def num_characters(self) -> int:
@@ -418,6 +439,7 @@ class Gym:
         """
         if self.executor is None:
             return _run_shard(self.shards[0], policy, steps, on_episode)
+        self.tail.running = len(self.shards)
         futures = [self.executor.submit(_run_shard, s, policy, steps, on_episode) for s in self.shards]
         wait(futures)  # all of them, also when one fails: no shard is left running
         return [ep for f in futures for ep in f.result()]
@@ -425,6 +447,7 @@ class Gym:
     def close(self) -> None:
         if self.executor is not None:
             self.executor.shutdown(wait=True)
+            self.tail.pool.close()
 
 
 class StepMaths:
@@ -522,6 +545,15 @@ def _rows(out, rows: slice):
 
 def _run_shard(shard: GymShard, policy: Policy, steps: int,
                on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
+    try:
+        return _steps(shard, policy, steps, on_episode)
+    finally:
+        if shard.tail is not None:
+            with shard.tail.lock:
+                shard.tail.running -= 1
+
+
+def _steps(shard: GymShard, policy: Policy, steps: int, on_episode: Callable[[Episode], None] | None) -> list[Episode]:
     out: list[Episode] = []
     clock = shard.clock
     t0 = time.perf_counter()

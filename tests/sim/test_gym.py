@@ -301,6 +301,48 @@ def test_shard_clocks_count_only_gym_steps(character: Character, cyclic_ref: Ref
         gym.close()
 
 
+def test_the_last_shard_steps_on_all_threads_with_the_same_results(character: Character, once_ref: Reference,
+                                                                    monkeypatch: pytest.MonkeyPatch):
+    """Once the other shard is done with its steps, the last one's physics runs on the gym's thread pool
+    (here shard 0, whose own physics is slowed); the episodes are bit for bit those of a gym that never
+    does."""
+    import time
+
+    import supertrack.sim.gym as gym_module
+
+    pooled: list[int] = []
+    plain = gym_module.run_physics
+
+    def run_physics(pool, models, *args):
+        if pool is not None:
+            pooled.append(len(models))
+        elif len(models) == 5:  # shard 0 of 9 characters in 2 threads (5 and 4): a slow core
+            time.sleep(0.004)
+        plain(pool, models, *args)
+
+    monkeypatch.setattr(gym_module, "run_physics", run_physics)
+
+    def policy(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
+        return 0.2 * torch.sin(sim.pos[:, 1:, :1].expand(-1, -1, 3) * 5.0)
+
+    episodes = []
+    for tail in (True, False):
+        gym = Gym(character, once_ref, GymConfig(characters=9, threads=2, max_frames=12, seed=3))
+        if not tail:
+            for shard in gym.shards:
+                shard.tail = None
+        try:
+            episodes.append(gym.step(policy, steps=30))
+        finally:
+            gym.close()
+        if tail:
+            assert pooled and set(pooled) == {5}, "the slow shard's last steps did not use the pool"
+    a, b = episodes
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b, strict=True):
+        assert x.clip == y.clip and x.fell == y.fell and torch.equal(x.rows, y.rows)
+
+
 def test_gym_rejects_mismatched_rates(character: Character, cyclic_ref: Reference):
     """Physics step times substeps must equal the reference frame time (2 x 1/240 s is not 1/60 s)."""
     with pytest.raises(ValueError, match="substeps"):
