@@ -62,11 +62,6 @@ class FrameLayout:
     def width(self) -> int:
         return 26 * self.bodies + 7 * self.joints
 
-    @property
-    def targets_at(self) -> int:
-        """Column where the targets start (after S and K)."""
-        return 26 * self.bodies
-
     def pack(self, sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor) -> Tensor:
         """Rows ``[..., width]`` from ``S, K [..., B]``, ``target_rot [..., J, 4]``, ``target_vel [..., J, 3]``."""
         return torch.cat((sim.flat().flatten(-2), kin.flat().flatten(-2), target_rot.flatten(-2),

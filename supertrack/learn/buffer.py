@@ -55,22 +55,10 @@ class Buffer:
         self.frames_added = 0
         self.gen = torch.Generator().manual_seed(seed)
 
-    # Views of the stored frames: S, K ``[capacity, B, 13]`` (flat), targets ``[capacity, J, 4 | 3]``.
     @property
     def sim(self) -> Tensor:
+        """A view of the stored simulated states, ``[capacity, B, 13]`` (flat)."""
         return self.layout.split(self.rows)[0]
-
-    @property
-    def kin(self) -> Tensor:
-        return self.layout.split(self.rows)[1]
-
-    @property
-    def target_rot(self) -> Tensor:
-        return self.layout.split(self.rows)[2]
-
-    @property
-    def target_vel(self) -> Tensor:
-        return self.layout.split(self.rows)[3]
 
     def add(self, episode: Episode) -> None:
         """Append one episode's frames (an episode longer than the ring keeps its last frames)."""

@@ -375,8 +375,8 @@ class GymShard:
         s = self.slots
         n = s.length[idx]
         # Close each episode with its final state (its targets, never applied, repeat the last ones).
-        last_targets = s.rows[idx, n - 1, s.layout.targets_at :]
-        s.rows[idx, n] = torch.cat((self.sim[idx].flat().flatten(-2), kin[idx].flat().flatten(-2), last_targets), -1)
+        _, _, last_rot, last_vel = s.layout.split(s.rows[idx, n - 1])
+        s.rows[idx, n] = s.layout.pack(self.sim[idx], kin[idx], last_rot, last_vel)
         episodes = [Episode(s.rows[i, : k + 1].clone(), s.layout, c, f)
                     for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(),
                                           strict=True)]
@@ -410,7 +410,7 @@ class Gym:
                 shard.maths.targets(torch.zeros(n, j, 3), shard._next[1], torch.zeros(n, j, 3), shard.sim,
                                     shard._kin_now)
             # The compiler leaves a great many long-lived objects behind; frozen, Python's full garbage
-            # collections (every few seconds of stepping) no longer walk them (~0.2 s each otherwise).
+            # collections (every few seconds of stepping) no longer walk them.
             # Collected first, so that no garbage is frozen with them (freezing is for the process).
             gc.collect()
             gc.freeze()
@@ -555,6 +555,7 @@ def _run_shard(shard: GymShard, policy: Policy, steps: int,
 
 def _steps(shard: GymShard, policy: Policy, steps: int, on_episode: Callable[[Episode], None] | None) -> list[Episode]:
     out: list[Episode] = []
+    keep = out.append if on_episode is None else on_episode
     clock = shard.clock
     t0 = time.perf_counter()
     with torch.no_grad(), shard.exclusive():
@@ -564,11 +565,8 @@ def _steps(shard: GymShard, policy: Policy, steps: int, on_episode: Callable[[Ep
             clock.physics += shard.last_physics[0]
             clock.waiting += shard.last_physics[1]
             clock.steps += 1
-            if on_episode is None:
-                out += episodes
-            else:
-                for ep in episodes:
-                    on_episode(ep)
+            for ep in episodes:
+                keep(ep)
             now = time.perf_counter()
             clock.total += now - t0
             t0 = now

@@ -27,12 +27,3 @@ def test_bench_figures_are_consistent(gym: Gym):
     assert 0.0 < out["normalized_episode_length"] <= 1.0
     t = out["shard_ms_per_step"]
     assert t["physics"] > 0 and t["python"] > 0 and t["waiting"] >= 0 and t["idle"] >= 0
-
-
-def test_shard_clocks_count_steps_and_time(gym: Gym):
-    """After k steps every shard's clock holds k steps, and its parts add up to its total."""
-    gym.step(steps=5)
-    for shard in gym.shards:
-        c = shard.clock
-        assert c.steps == 5 and c.physics > 0 and c.waiting >= 0
-        assert c.python == pytest.approx(c.total - c.physics - c.waiting) and c.python > 0

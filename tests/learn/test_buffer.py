@@ -130,7 +130,7 @@ def test_state_dict_round_trip():
     blob.seek(0)
     other = Buffer(capacity=30, bodies=B, joints=J, seed=123)
     other.load_state_dict(torch.load(blob))
-    for key in ("sim", "kin", "target_rot", "target_vel", "episode"):
+    for key in ("rows", "episode", "frame"):  # rows: S, K and the targets, packed
         assert torch.equal(getattr(other, key), getattr(buf, key))
     assert (other.head, other.size, other.episodes_added, other.frames_added) == (
         buf.head, buf.size, buf.episodes_added, buf.frames_added)
@@ -161,6 +161,6 @@ def test_frames_pack_into_one_row_and_split_back():
     assert rows.shape == (5, layout.width) and layout.width == 26 * B + 7 * J
     s, k, r, v = layout.split(rows)
     assert torch.equal(s, sim.flat()) and torch.equal(k, kin.flat()) and torch.equal(r, rot) and torch.equal(v, vel)
-    assert torch.equal(rows[:, layout.targets_at :], torch.cat((rot.flatten(-2), vel.flatten(-2)), -1))
+    assert torch.equal(rows[:, 26 * B :], torch.cat((rot.flatten(-2), vel.flatten(-2)), -1))
     r[0, 0, 0] = 123.0  # a view: writes reach the row
     assert rows[0, 2 * 13 * B] == 123.0
