@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 from collections.abc import Callable
 
@@ -175,7 +176,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         db, char, ref, _ = build_world(args.data or DEFAULT_DATA, 1, 1)
         gym_cfg, policy, name = GymConfig(), zero_policy, "zero"
     else:
-        run = open_run(args.run, args.data)
+        run = open_run(args.run, args.data, getattr(args, "checkpoint", None))
         char, ref, gym_cfg = run.character, run.reference, run.config.gym
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
     print(f"eval: {name} policy on {', '.join(ref.names)}, {args.episodes} episodes, up to {args.max_seconds:.0f} s",
@@ -340,16 +341,40 @@ def cmd_baseline_ppo(args: argparse.Namespace) -> None:
     _finish_training(trainer, args, out)
 
 
+def _slug(data: str) -> str:
+    """A data spec as part of a folder name."""
+    return data.replace(":", "_").replace("/", "_").replace(",", "+")
+
+
 def cmd_bench_compare(args: argparse.Namespace) -> None:
     from supertrack.bench.compare import compare
 
-    out = args.out or f"runs/compare_{args.data.replace(':', '_').replace('/', '_')}_{args.minutes:g}min"
+    out = args.out or f"runs/compare_{_slug(args.data)}_{args.minutes:g}min"
     print(f"bench compare: SuperTrack and PPO on {args.data}, {args.minutes:g} min each; folder {out}", flush=True)
     result = compare(args.data, args.minutes, args.seed, out, args.episodes, args.max_seconds,
                      progress=lambda m: print(m, flush=True))
     r = result["ratio_supertrack_over_ppo"]
     print("SuperTrack / PPO: " + ", ".join(f"{k} {v:.3g}" if v is not None else f"{k} n/a" for k, v in r.items())
           + f"; plot {result['compare_png']}")
+    if args.json:
+        _print_json(result)
+
+
+def cmd_bench_learning(args: argparse.Namespace) -> None:
+    from supertrack.bench.learning import bench_learning
+
+    out = args.out or f"runs/learning_{_slug(args.data)}_{args.minutes:g}min"
+    result = bench_learning(args.data, args.minutes, args.seeds, out, args.set, args.preset, args.snapshot_minutes,
+                            args.episodes, args.max_seconds, args.first_seed, progress=lambda m: print(m, flush=True))
+    for name, s in result["per_seed"].items():
+        curve = ", ".join(f"{p['minutes']:.1f} min {p['normalized_episode_length']:.3f}" for p in s["curve"])
+        print(f"{name}: {curve}; first >= 0.5 at {s['minutes_to_0.5']} min, >= 0.95 at {s['minutes_to_0.95']} min")
+    f = result["per_seed"]
+    finals = [s["final"] for s in f.values()]
+    print(f"final, median over {len(finals)} seeds: episode length "
+          f"{statistics.median(p['normalized_episode_length'] for p in finals):.3f}, survival at 10 s "
+          f"{statistics.median(p['survival_10s'] for p in finals):.3f}, at 60 s "
+          f"{statistics.median(p['survival_60s'] for p in finals):.3f}; wrote {result['learning_png']}")
     if args.json:
         _print_json(result)
 
@@ -379,6 +404,22 @@ def _add_baseline_parsers(sub, bench) -> None:
     bc.add_argument("--out", default=None, help="folder (default runs/compare_<data>_<minutes>min)")
     bc.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bc.set_defaults(fn=cmd_bench_compare)
+
+
+def _add_learning_parser(bench) -> None:
+    bl = bench.add_parser("learning", help="several seeds trained with `train`, snapshots evaluated with `eval`")
+    bl.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
+    bl.add_argument("--minutes", type=float, default=15.0, help="training time of each seed (default 15)")
+    bl.add_argument("--seeds", type=int, default=3, help="seeds, trained one after the other (default 3)")
+    bl.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
+    bl.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="training preset (default cpu)")
+    bl.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting (repeatable)")
+    bl.add_argument("--snapshot-minutes", type=float, default=2.5, help="minutes between snapshots (default 2.5)")
+    bl.add_argument("--episodes", type=int, default=32, help="evaluation episodes per snapshot (default 32)")
+    bl.add_argument("--max-seconds", type=float, default=60.0, help="evaluation horizon (default 60)")
+    bl.add_argument("--out", default=None, help="folder (default runs/learning_<data>_<minutes>min)")
+    bl.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bl.set_defaults(fn=cmd_bench_learning)
 
 
 def _add_export_parsers(sub, bench) -> None:
@@ -460,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--policy", choices=["trained", "zero"], default="trained", help="zero: plain PD floor")
     ev.add_argument("--seed", type=int, default=0, help="random starts (same seed, same numbers)")
     ev.add_argument("--no-plots", action="store_true", help="do not write survival.png / training.png")
+    ev.add_argument("--checkpoint", default=None,
+                    help="evaluate this checkpoint of the run (a file in RUN/snapshots/ or a path) instead of its last")
     ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ev.set_defaults(fn=cmd_eval)
 
@@ -489,6 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_export_parsers(sub, bench)
     _add_baseline_parsers(sub, bench)
+    _add_learning_parser(bench)
     return p
 
 

@@ -101,3 +101,27 @@ def plot_compare(runs: dict[str, tuple[str | Path, dict]], path: str | Path, tit
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def plot_learning(curves: dict[str, list[dict]], path: str | Path, title: str) -> Path:
+    """Evaluation against training minutes for each seed: normalised episode length (solid) and
+    survival at 10 s (dashed), and the joint rotation error below."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    for i, (name, curve) in enumerate(curves.items()):
+        color = f"C{i}"
+        t = [p["minutes"] for p in curve]
+        top.plot(t, [p["normalized_episode_length"] for p in curve], "o-", color=color, label=f"{name} ep. length")
+        top.plot(t, [p["survival_10s"] for p in curve], "s--", color=color, alpha=0.6, label=f"{name} S(10 s)")
+        bottom.plot(t, [p["rot_err_rad"] for p in curve], "o-", color=color, label=name)
+    top.set_ylabel("evaluation (deterministic)")
+    top.set_ylim(-0.02, 1.02)
+    top.grid(alpha=0.3)
+    top.legend(fontsize=7, ncol=2)
+    top.set_title(title, fontsize=9)
+    bottom.set_ylabel("joint rotation error (rad)")
+    bottom.set_xlabel("training minutes (wall-clock, compile included)")
+    bottom.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

@@ -41,11 +41,20 @@ class Run:
         return self.models.world_model
 
 
-def open_run(path: str | Path, data: str | list[str] | None = None) -> Run:
-    """Load ``path`` (a run folder). ``data`` replaces the run's own data spec for the reference."""
+def open_run(path: str | Path, data: str | list[str] | None = None, weights: str | Path | None = None) -> Run:
+    """Load ``path`` (a run folder). ``data`` replaces the run's own data spec for the reference;
+    ``weights`` names another checkpoint of the run (a file in ``snapshots/``, or a path) to load
+    instead of its last one. Where the run kept an average of its policy's weights
+    (``policy.ema``), that average is the policy."""
     path = Path(path)
     if not (path / "config.yaml").exists() or not (path / checkpoint.CHECKPOINT).exists():
         raise SupertrackError(f"{path} is not a run folder (needs config.yaml and {checkpoint.CHECKPOINT})")
+    ckpt = path / checkpoint.CHECKPOINT
+    if weights is not None:
+        ckpt = Path(weights) if Path(weights).exists() else path / "snapshots" / str(weights)
+        if not ckpt.exists():
+            kept = sorted(p.name for p in (path / "snapshots").glob("*.pt"))
+            raise SupertrackError(f"--checkpoint {weights}: no such file (snapshots of {path}: {kept or 'none'})")
     raw = yaml.safe_load((path / "config.yaml").read_text())
     cfg = ppo_config.from_dict(raw) if ppo_config.is_ppo(raw) else from_dict(raw)
     train_db = load_database(cfg.data)
@@ -57,7 +66,7 @@ def open_run(path: str | Path, data: str | list[str] | None = None) -> Run:
     else:
         db = train_db
     reference = build_reference(db.clips, character, db.weights)
-    state = checkpoint.load(path / checkpoint.CHECKPOINT)
+    state = checkpoint.load(ckpt)
     if isinstance(cfg, PPOConfig):
         models = Models(None, build_policy(cfg, character, empty_stats(character).state))
         algorithm = "ppo"
@@ -66,6 +75,6 @@ def open_run(path: str | Path, data: str | list[str] | None = None) -> Run:
         models.world_model.load_state_dict(state["world_model"])
         models.world_model.eval()
         algorithm = "supertrack"
-    models.policy.load_state_dict(state["policy"])
+    models.policy.load_state_dict(state.get("policy_ema", state["policy"]))
     models.policy.eval()
     return Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]), algorithm)

@@ -49,6 +49,7 @@ class Buffer:
         self.rows = torch.zeros(capacity, self.layout.width)
         self.episode = torch.full((capacity,), -1, dtype=torch.long)
         self.frame = torch.zeros(capacity, dtype=torch.long)  # index of each row within its episode
+        self.stamp = torch.zeros(capacity, dtype=torch.long)  # the learner's iteration when each row came in
         self.head = 0  # next frame to write
         self.size = 0  # frames holding data
         self.episodes_added = 0
@@ -60,8 +61,9 @@ class Buffer:
         """A view of the stored simulated states, ``[capacity, B, 13]`` (flat)."""
         return self.layout.split(self.rows)[0]
 
-    def add(self, episode: Episode) -> None:
-        """Append one episode's frames (an episode longer than the ring keeps its last frames)."""
+    def add(self, episode: Episode, stamp: int = 0) -> None:
+        """Append one episode's frames (an episode longer than the ring keeps its last frames);
+        ``stamp`` (the learner's iteration) dates them for :meth:`age`."""
         if episode.layout != self.layout:
             raise ValueError(f"episode frames {episode.layout} do not fit this buffer's {self.layout}")
         length = episode.length
@@ -73,23 +75,37 @@ class Buffer:
             self.rows[dst] = part
             self.episode[dst] = self.episodes_added
             self.frame[dst] = torch.arange(*frames)
+            self.stamp[dst] = stamp
         self.episodes_added += 1
         self.frames_added += n
         self.head = (self.head + n) % self.capacity
         self.size = min(self.capacity, self.size + n)
 
-    def can_sample(self, window: int) -> bool:
-        """Whether at least one full window lies inside one stored episode."""
-        return bool(self._valid_starts(window).any()) if self.size >= window else False
+    def can_sample(self, window: int, newest: int | None = None) -> bool:
+        """Whether at least one full window lies inside one stored episode (among the ``newest``
+        frames written, if given)."""
+        return bool(self._valid_starts(window, newest).any()) if self.size >= window else False
 
-    def _valid_starts(self, window: int) -> Tensor:
+    def _valid_starts(self, window: int, newest: int | None = None) -> Tensor:
         end = (torch.arange(self.capacity) + window - 1) % self.capacity
         same = (self.episode >= 0) & (self.episode == self.episode[end])
-        return same & (self.frame[end] - self.frame == window - 1)
+        valid = same & (self.frame[end] - self.frame == window - 1)
+        if newest is not None:  # rows written among the last ``newest``: behind the head, within reach
+            behind = (self.head - torch.arange(self.capacity) - 1) % self.capacity  # 0 for the last row written
+            valid &= behind < min(newest, self.size)
+        return valid
 
-    def sample(self, batch: int, window: int) -> Window:
-        """``batch`` windows of ``window`` frames, starts uniform over the valid ones."""
-        valid = torch.nonzero(self._valid_starts(window)).flatten()
+    def age(self, now: int) -> tuple[float, float] | None:
+        """Mean and largest age of the stored frames, in iterations before ``now`` (None if empty)."""
+        if self.size == 0:
+            return None
+        ages = (now - self.stamp[self.episode >= 0]).float()
+        return float(ages.mean()), float(ages.max())
+
+    def sample(self, batch: int, window: int, newest: int | None = None) -> Window:
+        """``batch`` windows of ``window`` frames, starts uniform over the valid ones (those among the
+        ``newest`` frames written, if given)."""
+        valid = torch.nonzero(self._valid_starts(window, newest)).flatten()
         if valid.numel() == 0:
             raise RuntimeError(f"no episode in the buffer holds a window of {window} frames yet")
         starts = valid[torch.randint(valid.numel(), (batch,), generator=self.gen)]
@@ -99,7 +115,7 @@ class Buffer:
                       target_vel=target_vel)
 
     def state_dict(self) -> dict:
-        return {"rows": self.rows, "episode": self.episode, "frame": self.frame, "head": self.head,
+        return {"rows": self.rows, "episode": self.episode, "frame": self.frame, "stamp": self.stamp, "head": self.head,
                 "size": self.size, "episodes_added": self.episodes_added, "frames_added": self.frames_added,
                 "gen": self.gen.get_state()}
 
@@ -107,6 +123,7 @@ class Buffer:
         self.rows.copy_(state["rows"])
         self.episode.copy_(state["episode"])
         self.frame.copy_(state["frame"])
+        self.stamp.copy_(state["stamp"])
         self.head, self.size = int(state["head"]), int(state["size"])
         self.episodes_added, self.frames_added = int(state["episodes_added"]), int(state["frames_added"])
         self.gen.set_state(state["gen"])

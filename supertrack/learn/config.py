@@ -20,7 +20,11 @@ class WorldModelConfig:
     net: NetConfig = field(default_factory=NetConfig)
     batch: int = 256  # windows per step
     window: int = 8  # frames per window
-    lr: float = 1e-3  # RAdam learning rate
+    lr: float = 1e-3  # learning rate
+    optimizer: str = "radam"  # adam | radam (Table 1) | muon (hidden matrices; Adam for the rest)
+    beta1: float = 0.9
+    beta2: float = 0.999
+    updates: int = 1  # world-model steps (each on a fresh batch) per training iteration
 
 
 @dataclass
@@ -30,9 +34,19 @@ class PolicyConfig:
     net: NetConfig = field(default_factory=NetConfig)
     batch: int = 128  # windows per step
     window: int = 32  # frames per window
-    lr: float = 1e-4  # RAdam learning rate
+    lr: float = 1e-4  # learning rate
+    optimizer: str = "radam"  # adam | radam (Table 1) | muon (hidden matrices; Adam for the rest)
+    beta1: float = 0.9
+    beta2: float = 0.999
     sigma: float = 0.1  # offset noise, in training and in the gym
     grad_clip: float = 1.0  # gradient norm clip (0: off)
+    init_scale: float = 0.01  # the last layer's initial weights x this, bias 0: the first policy is ~plain PD
+    lr_boost: float = 1.0  # learning rate x this until the training curve first passes lr_boost_until
+    lr_boost_until: float = 0.75  # normalised episode length (gym, with noise) that ends the boost
+    lr_boost_ramp: int = 300  # iterations over which the boost ramps back to x1
+    window_grad_cap: float = 0.0  # cap each window's state gradient at this x the batch median (0: off)
+    survival_weight: float = 0.0  # weight of the soft survival term of the imagined rollout (0: off)
+    ema: float = 0.0  # decay of an average of the policy's weights, used by eval and export (0: off)
 
 
 @dataclass
@@ -45,7 +59,7 @@ class TrainConfig:
     gym: GymConfig = field(default_factory=GymConfig)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
-    buffer_frames: int = 150_000  # cyclic buffer capacity
+    buffer_frames: int = 150_000  # cyclic buffer capacity (Table 1; the cpu preset sizes it to its sample rate)
     min_buffer_frames: int = 2_000  # gather this much before the first update
     policy_lag: int = 1  # the gym's policy is refreshed every N updates (so at most N updates old)
     keep_fraction: float = 1.0  # fraction of gathered episodes kept in the buffer (§5.1.5)
@@ -56,6 +70,7 @@ class TrainConfig:
     seed: int = 0
     log_every_s: float = 10.0
     checkpoint_every_s: float = 60.0
+    snapshot_every_s: float = 0.0  # keep the policy every N s of wall-clock in snapshots/ (0: off)
     max_bad_steps: int = 20  # consecutive non-finite losses before the run stops
 
 
@@ -64,11 +79,16 @@ def preset(name: str) -> TrainConfig:
     if name == "cpu":
         # One core for the gym (1 shard of 64 characters), one for the networks; 3 x 256 networks
         # and small batches keep an iteration near 0.3 s, so 30 minutes give several thousand.
+        # Adam (0.9, 0.95) instead of RAdam, whose rectification damps the first ~2,000 steps; a
+        # buffer that turns over every ~120 iterations at 256 samples an iteration (the paper's
+        # 150,000 frames would hold ~590 iterations of data). README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
             gym=GymConfig(characters=64, threads=1, compile=True),
-            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3),
-            policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4),
+            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3, optimizer="adam",
+                                         beta2=0.95),
+            policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4, optimizer="adam", beta2=0.95),
+            buffer_frames=30_000,
         )
     if name == "paper":
         return TrainConfig(

@@ -1,12 +1,16 @@
 """World-model and policy losses (Algorithms 1 and 2), each returning its named terms.
 
-Terms are L1 means (over batch, frames, bodies and components); the weights of each term are set
-from the first batch so that every term starts at about 1 (``LossWeights.calibrate``), the offset
-regularisers two orders of magnitude smaller.
+Terms are L1 means (over batch, frames, bodies and components). Each term's weight is set once,
+from the first batch and from references that no network shapes (``LossWeights.calibrate``): the
+world model's terms weigh 1 for constant-velocity extrapolation of that batch, the policy's six
+tracking terms weigh 1 for the error that plain PD (the recorded simulation) made on it, and the
+offset regularisers weigh ``reg_scale`` for offsets of the size of the exploration noise, so their
+weight does not depend on the policy's initial output.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -14,7 +18,7 @@ from torch import Tensor
 
 from supertrack.learn.buffer import Window
 from supertrack.learn.features import local
-from supertrack.learn.networks import Policy, WorldModel
+from supertrack.learn.networks import Policy, WorldModel, integrate
 from supertrack.math.quat import quat_diff_rotvec
 from supertrack.state import BodyState
 
@@ -32,7 +36,7 @@ class LossWeights:
     reg_scale: float = 0.01  # regularisers relative to the other terms
 
     def calibrate(self, terms: dict[str, Tensor]) -> None:
-        """``w = 1 / value`` of each term on this batch; regularisers ``reg_scale`` of that."""
+        """``w = 1 / value`` of each reference term; regularisers ``reg_scale`` of that."""
         for k, v in terms.items():
             base = 1.0 / max(float(v.detach()), 1e-6)
             self.weights[k] = base * self.reg_scale if k in REG_TERMS else base
@@ -42,12 +46,48 @@ class LossWeights:
         return sum(self.weights.get(k, 1.0) * v for k, v in terms.items())
 
 
+def constant_velocity_frame(model: WorldModel, x: BodyState, t_rot: Tensor, t_vel: Tensor, dt: float) -> BodyState:
+    """A world-model frame without the model: zero accelerations (the weights' reference)."""
+    return integrate(x, torch.zeros_like(x.vel), torch.zeros_like(x.ang), dt)
+
+
+def world_model_reference_terms(win: Window, dt: float) -> dict[str, Tensor]:
+    """The world model's terms for constant-velocity extrapolation of ``win``."""
+    with torch.no_grad():
+        return world_model_loss(None, win, dt, constant_velocity_frame)[0]
+
+
+def regulariser_reference(sigma: float) -> dict[str, Tensor]:
+    """``lreg`` and ``sreg`` per joint for offsets ``~ N(0, sigma^2)`` in each of 3 components:
+    ``E||o||^2 = 3 sigma^2``, ``E||o||_1 = 3 sigma sqrt(2 / pi)``."""
+    return {"lreg": torch.tensor(3 * sigma**2), "sreg": torch.tensor(3 * sigma * math.sqrt(2 / math.pi))}
+
+
+def policy_reference_terms(win: Window, sigma: float) -> dict[str, Tensor]:
+    """The policy's terms for what the gym's policy did in ``win`` (the recorded simulation against
+    the reference), and the regularisers at offsets of the noise's size."""
+    with torch.no_grad():
+        return {**tracking_terms(win.sim[:, 1:], win.kin[:, 1:]), **regulariser_reference(sigma)}
+
+
+def tracking_terms(pred: BodyState, kin: BodyState) -> dict[str, Tensor]:
+    """The six local terms of Algorithm 2: ``Local(P)`` against ``Local(K)``, ``[N, W, B]`` each."""
+    p, k = local(pred), local(kin)
+    return {
+        "lpos": (p.pos - k.pos).abs().mean(),
+        "lvel": (p.vel - k.vel).abs().mean(),
+        "lrot": (p.rot - k.rot).abs().mean(),
+        "lang": (p.ang - k.ang).abs().mean(),
+        "hei": (p.height - k.height).abs().mean(),
+        "up": (p.up - k.up).abs().mean(),
+    }
+
+
 def policy_frame(policy: Policy, model: WorldModel, x: BodyState, k_next: BodyState, k_rot: Tensor,
                  k_vel: Tensor, noise: Tensor, dt: float) -> tuple[BodyState, Tensor]:
     """One frame of Algorithm 2: offsets, noisy PD targets, world-model step. Returns ``(P', o)``."""
     o = policy(x, k_next)
-    t_rot = policy.targets(o + noise, k_rot)
-    return model.step(x, t_rot, k_vel, dt), o
+    return model.step(x, policy.noisy_targets(o, noise, k_rot), k_vel, dt), o
 
 
 def world_model_frame(model: WorldModel, x: BodyState, t_rot: Tensor, t_vel: Tensor, dt: float) -> BodyState:
@@ -80,34 +120,93 @@ def world_model_loss(model: WorldModel, win: Window, dt: float,
     return terms, pred
 
 
+@dataclass
+class RolloutOptions:
+    """Levers of the policy's imagined rollout, off by default (Algorithm 2 as the paper has it).
+
+    ``window_grad_cap``: the gradient flowing back into each frame's state is capped, window by
+    window, at this multiple of the batch's median window (0: off). ``survival``: add the ``dead``
+    term, the share of imagined frames after the character has "fallen" by a soft rule
+    (:func:`soft_alive`). ``keep_offsets``: a list that receives each frame's offsets with their
+    gradients retained, to read per-window gradient norms after ``backward``.
+    """
+
+    window_grad_cap: float = 0.0
+    survival: bool = False
+    keep_offsets: list | None = None
+
+
 def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma: float,
-                kin_targets, frame=policy_frame) -> dict[str, Tensor]:
+                kin_targets, frame=policy_frame, options: RolloutOptions | None = None) -> dict[str, Tensor]:
     """Algorithm 2: from the true ``S_0`` the policy acts through the (frozen) world model.
 
     ``kin_targets(kin) -> (joint_rot, joint_vel)`` gives the kinematic joint rotations and
     velocities of the window's kinematic states. Returns the six local terms and the two offset
-    regularisers.
+    regularisers (and ``dead`` with ``options.survival``).
     """
+    opt = options or RolloutOptions()
     kin = win.kin
     w = kin.pos.shape[1]
     k_rot, k_vel = kin_targets(kin)  # [N, W, J, 4], [N, W, J, 3]
     x = win.sim[:, 0]
     preds, offsets = [], []
     for i in range(w - 1):
+        if opt.window_grad_cap > 0 and i > 0:
+            x = x.map(lambda t: cap_window_grads(t, opt.window_grad_cap))
         noise = sigma * torch.randn(*k_vel.shape[:1], *k_vel.shape[2:], device=k_vel.device)
         x, o = frame(policy, model, x, kin[:, i + 1], k_rot[:, i + 1], k_vel[:, i + 1], noise, dt)
+        if opt.keep_offsets is not None and o.requires_grad:
+            o.retain_grad()
+            opt.keep_offsets.append(o)
         preds.append(x)
         offsets.append(o)
-    p = local(BodyState.stack(preds, dim=1))
-    k = local(kin[:, 1:])
+    pred = BodyState.stack(preds, dim=1)
     o = torch.stack(offsets, dim=1)
-    return {
-        "lpos": (p.pos - k.pos).abs().mean(),
-        "lvel": (p.vel - k.vel).abs().mean(),
-        "lrot": (p.rot - k.rot).abs().mean(),
-        "lang": (p.ang - k.ang).abs().mean(),
-        "hei": (p.height - k.height).abs().mean(),
-        "up": (p.up - k.up).abs().mean(),
+    terms = {
+        **tracking_terms(pred, kin[:, 1:]),
         "lreg": (o * o).sum(-1).mean(),
         "sreg": o.abs().sum(-1).mean(),
     }
+    if opt.survival:
+        terms["dead"] = 1.0 - torch.cumprod(soft_alive(pred, kin[:, 1:]), dim=1).mean()
+    return terms
+
+
+def soft_alive(pred: BodyState, kin: BodyState, height_m: float = 0.25, height_soft: float = 0.05,
+               tilt: float = 0.3, tilt_soft: float = 0.1) -> Tensor:
+    """How "up" each imagined frame is, in (0, 1): ``sigmoid`` of the root height error against
+    ``height_m`` times ``sigmoid`` of the tilt error (``1 - cos`` between the two root frames' up
+    vectors, 0.3 is about 45 degrees) against ``tilt``. ``[N, W, B] -> [N, W]``."""
+    dh = (pred.pos[..., 0, 2] - kin.pos[..., 0, 2]).abs()
+    cos = (local(pred).up * local(kin).up).sum(-1)
+    return torch.sigmoid((height_m - dh) / height_soft) * torch.sigmoid((tilt - (1.0 - cos)) / tilt_soft)
+
+
+class _CapRows(torch.autograd.Function):
+    """Identity forward; backward scales each row's gradient down to ``k`` x the rows' median norm."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, k: float) -> Tensor:
+        ctx.k = k
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        norm = g.reshape(g.shape[0], -1).norm(dim=1)  # [N]
+        cap = ctx.k * norm.median()
+        scale = torch.where(norm > cap, cap / norm.clamp_min(1e-30), torch.ones_like(norm))
+        return g * scale.reshape(-1, *([1] * (g.dim() - 1))), None
+
+
+def cap_window_grads(x: Tensor, k: float) -> Tensor:
+    """``x [N, ...]`` unchanged; the gradient through it capped per window (row) at ``k`` x median."""
+    return _CapRows.apply(x, k)
+
+
+def window_grad_norms(offsets: list[Tensor]) -> Tensor:
+    """Per-window norm of the loss's gradient on the offsets of all frames, ``[N]`` (after backward)."""
+    grads = [o.grad for o in offsets if o.grad is not None]
+    if not grads:
+        return torch.zeros(0)
+    g = torch.stack(grads, dim=1)  # [N, W-1, J, 3]
+    return g.reshape(g.shape[0], -1).norm(dim=1)

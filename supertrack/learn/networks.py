@@ -73,7 +73,9 @@ class Policy(nn.Module):
     """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]``; hinge offsets on their axis."""
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
-                 hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA):
+                 hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0):
+        """``init_scale`` multiplies the last layer's initial weights (and zeroes its bias below 1),
+        so that a small value starts the policy near plain PD (zero offsets)."""
         super().__init__()
         self.joints = joints
         self.alpha = alpha
@@ -81,6 +83,10 @@ class Policy(nn.Module):
         self.register_buffer("hinge_axes", hinge_axes.clone().float())
         self.register_buffer("hinge_mask", hinge_mask.clone())
         self.net = mlp(2 * (16 * bodies + 3), 3 * joints, cfg)
+        if init_scale != 1.0:
+            with torch.no_grad():
+                self.net[-1].weight.mul_(init_scale)
+                self.net[-1].bias.zero_()
 
     def features(self, sim: BodyState, kin_next: BodyState) -> Tensor:
         """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)``."""
@@ -89,8 +95,17 @@ class Policy(nn.Module):
     def forward(self, sim: BodyState, kin_next: BodyState) -> Tensor:
         inp = self.features(sim, kin_next)
         o = self.net(inp).reshape(*inp.shape[:-1], self.joints, 3)
-        return mask_hinges(o, self.hinge_axes, self.hinge_mask)
+        return self.mask(o)
+
+    def mask(self, offsets: Tensor) -> Tensor:
+        """Hinge offsets projected on their axis, ``[..., J, 3]``."""
+        return mask_hinges(offsets, self.hinge_axes, self.hinge_mask)
 
     def targets(self, offsets: Tensor, kin_rot: Tensor) -> Tensor:
         """PD target rotations ``exp(alpha/2 o) (x) k``."""
         return pd_targets(offsets, kin_rot, self.alpha)
+
+    def noisy_targets(self, offsets: Tensor, noise: Tensor, kin_rot: Tensor) -> Tensor:
+        """The PD targets of ``offsets + noise`` with the sum masked to the hinge axes, as the gym
+        sends them (the gym masks what its policy and noise give together)."""
+        return self.targets(self.mask(offsets + noise), kin_rot)

@@ -7,6 +7,8 @@ A run folder holds ``config.yaml``, ``character.xml``, ``metrics.jsonl``, Tensor
 from __future__ import annotations
 
 import contextlib
+import copy
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -22,8 +24,19 @@ from supertrack.learn.buffer import Buffer
 from supertrack.learn.collector import Collector
 from supertrack.learn.config import TrainConfig, save_yaml, to_dict
 from supertrack.learn.features import FeatureStats, Normalizer, fit_stats
-from supertrack.learn.losses import LossWeights, policy_frame, policy_loss, world_model_frame, world_model_loss
+from supertrack.learn.losses import (
+    LossWeights,
+    RolloutOptions,
+    policy_frame,
+    policy_loss,
+    policy_reference_terms,
+    window_grad_norms,
+    world_model_frame,
+    world_model_loss,
+    world_model_reference_terms,
+)
 from supertrack.learn.networks import Policy, WorldModel
+from supertrack.learn.optim import make_optimizer, step_factor
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
 
@@ -39,7 +52,8 @@ class Models:
 def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) -> Models:
     b, j = character.num_bodies, character.num_joints
     wm = WorldModel(b, j, cfg.world_model.net, stats)
-    pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha)
+    pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha,
+                 init_scale=cfg.policy.init_scale)
     return Models(wm, pol)
 
 
@@ -70,8 +84,13 @@ class Trainer:
         self.models = build_models(cfg, character, stats)
         self.models.world_model.to(self.device)
         self.models.policy.to(self.device)
-        self.wm_opt = torch.optim.RAdam(self.models.world_model.net.parameters(), lr=cfg.world_model.lr)
-        self.pol_opt = torch.optim.RAdam(self.models.policy.net.parameters(), lr=cfg.policy.lr)
+        wc, pc = cfg.world_model, cfg.policy
+        self.wm_opt = make_optimizer(self.models.world_model.net, wc.optimizer, wc.lr, (wc.beta1, wc.beta2))
+        self.pol_opt = make_optimizer(self.models.policy.net, pc.optimizer, pc.lr, (pc.beta1, pc.beta2))
+        # An average of the policy's weights (cfg.policy.ema), which evaluation and export use.
+        self.policy_ema = copy.deepcopy(self.models.policy).requires_grad_(False) if pc.ema > 0 else None
+        self.boost_ended_at: int | None = None  # iteration at which the curve first passed lr_boost_until
+        self.diag: dict[str, float] = {}  # what tells the causes of slow learning apart (logged)
         self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
         # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead.
         self.wm_frame = torch.compile(world_model_frame, dynamic=False) if cfg.compile else world_model_frame
@@ -81,6 +100,8 @@ class Trainer:
         if self.state:
             self._restore(self.state)
         self.buffer = Buffer(cfg.buffer_frames, character.num_bodies, character.num_joints, seed=cfg.seed)
+        self.snapshots = self.out / "snapshots"
+        self._next_snapshot_s = cfg.snapshot_every_s
         self.gym = Gym(character, reference, cfg.gym)
         self.collector = Collector(self.gym, self.models.policy if self.iteration else None, cfg.policy.sigma,
                                    cfg.keep_fraction, seed=cfg.seed + 1,
@@ -106,6 +127,8 @@ class Trainer:
             "wm_weights": self.wm_weights.__dict__,
             "pol_weights": self.pol_weights.__dict__,
             "torch_rng": torch.get_rng_state(),
+            "boost_ended_at": self.boost_ended_at,
+            **({"policy_ema": self.policy_ema.state_dict()} if self.policy_ema is not None else {}),
         }
 
     def _restore(self, st: dict) -> None:
@@ -119,6 +142,9 @@ class Trainer:
         self.samples_before = int(st["samples"])
         self.seconds_before = float(st["seconds"])
         torch.set_rng_state(st["torch_rng"])
+        self.boost_ended_at = st.get("boost_ended_at")
+        if self.policy_ema is not None:
+            self.policy_ema.load_state_dict(st.get("policy_ema", st["policy"]))
 
     @property
     def samples(self) -> int:
@@ -135,49 +161,116 @@ class Trainer:
             return
         checkpoint.save_atomic(self.state_dict(), self.out / checkpoint.CHECKPOINT)
 
+    def snapshot(self, minutes: float) -> Path:
+        """Keep the networks as they are now in ``snapshots/<minutes>min.pt`` (a checkpoint that
+        ``supertrack eval RUN --checkpoint`` takes; no optimiser state)."""
+        self.snapshots.mkdir(exist_ok=True)
+        st = {k: v for k, v in self.state_dict().items() if k not in ("wm_opt", "pol_opt", "torch_rng")}
+        path = self.snapshots / f"{minutes:06.2f}min.pt"
+        checkpoint.save_atomic({**st, "minutes": minutes}, path)
+        return path
+
     # -- steps --------------------------------------------------------------------------------
     def _autocast(self):
         if self.cfg.bf16:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _apply(self, opt, params, weights: LossWeights, terms: dict, clip: float) -> bool:
-        """One optimiser step on the weighted terms; False (and no step) if the loss is not finite."""
-        if not weights.calibrated and all(bool(torch.isfinite(v)) for v in terms.values()):
-            weights.calibrate(terms)  # never from a non-finite batch: NaN weights would poison every later step
+    @staticmethod
+    def _calibrate(weights: LossWeights, reference: dict, extra: dict | None = None) -> None:
+        """Set the weights once, from reference terms (never from a non-finite batch: NaN weights
+        would poison every later step)."""
+        if not weights.calibrated and all(bool(torch.isfinite(v)) for v in reference.values()):
+            weights.calibrate(reference)
+            weights.weights.update(extra or {})
+
+    def _apply(self, opt, params, weights: LossWeights, terms: dict, clip: float) -> float | None:
+        """One optimiser step on the weighted terms; returns the gradient norm before clipping, or
+        None (and no step) if the loss is not finite."""
         total = weights.total(terms)
-        if not torch.isfinite(total):
-            opt.zero_grad(set_to_none=True)
-            return False
         opt.zero_grad(set_to_none=True)
+        if not torch.isfinite(total):
+            return None
         total.backward()
-        if clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, clip)
+        params = list(params)
+        norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else math.inf)
         opt.step()
-        return True
+        return float(norm)
 
     def world_model_step(self) -> dict[str, float]:
         c = self.cfg.world_model
-        win = self.buffer.sample(c.batch, c.window).to(self.device)
-        with self._autocast():
-            terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
-        ok = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
-        return self._record_terms("world_model", terms, ok)
+        for _ in range(max(1, c.updates)):
+            win = self.buffer.sample(c.batch, c.window).to(self.device)
+            self._calibrate(self.wm_weights, world_model_reference_terms(win, self.dt))
+            with self._autocast():
+                terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
+            norm = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
+            if norm is not None:
+                self.diag["world_model/grad_norm"] = norm
+        return self._record_terms("world_model", terms, norm is not None)
+
+    def policy_lr_factor(self) -> float:
+        """``lr_boost`` until the training curve first passes ``lr_boost_until``, then back to 1
+        over ``lr_boost_ramp`` iterations."""
+        c = self.cfg.policy
+        if c.lr_boost == 1.0:
+            return 1.0
+        if self.boost_ended_at is None:
+            if self.recent_lengths and self.normalized_episode_length >= c.lr_boost_until:
+                self.boost_ended_at = self.iteration
+            else:
+                return c.lr_boost
+        done = (self.iteration - self.boost_ended_at) / max(1, c.lr_boost_ramp)
+        return 1.0 + (c.lr_boost - 1.0) * max(0.0, 1.0 - done)
 
     def policy_step(self) -> dict[str, float]:
         c = self.cfg.policy
         wm = self.models.world_model
         win = self.buffer.sample(c.batch, c.window).to(self.device)
+        self._calibrate(self.pol_weights, policy_reference_terms(win, c.sigma), {"dead": c.survival_weight})
+        factor = self.policy_lr_factor()
+        self.pol_opt.set_lr(c.lr * factor)
+        kept: list = []
+        options = RolloutOptions(c.window_grad_cap, c.survival_weight > 0, kept)
         wm.requires_grad_(False)
         try:
             with self._autocast():
                 terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
-                                    lambda kin: joint_targets(self.character, kin), self.pol_frame)
-            ok = self._apply(self.pol_opt, self.models.policy.net.parameters(), self.pol_weights, terms,
-                             c.grad_clip)
+                                    lambda kin: joint_targets(self.character, kin), self.pol_frame, options)
+            norm = self._apply(self.pol_opt, self.models.policy.net.parameters(), self.pol_weights, terms,
+                               c.grad_clip)
         finally:
             wm.requires_grad_(True)
-        return self._record_terms("policy", terms, ok)
+        if norm is not None:
+            per_window = window_grad_norms(kept)
+            self.diag.update({"policy/grad_norm": norm, "policy/lr_factor": factor})
+            if per_window.numel():
+                self.diag.update({"policy/window_grad_max": float(per_window.max()),
+                                  "policy/window_grad_median": float(per_window.median())})
+            if self.policy_ema is not None:
+                with torch.no_grad():
+                    for e, p in zip(self.policy_ema.parameters(), self.models.policy.parameters(), strict=True):
+                        e.lerp_(p.detach(), 1.0 - c.ema)
+        return self._record_terms("policy", terms, norm is not None)
+
+    def diagnostics(self) -> dict[str, float]:
+        """What tells the causes of slow learning apart, for the log: each optimiser's step factor,
+        gradient norms before clipping (the policy's whole and per window, on its offsets), the world
+        model's open-loop error on the newest windows, and the age of the buffer's data."""
+        c = self.cfg.world_model
+        out = {**self.diag, "world_model/step_factor": step_factor(self.wm_opt),
+               "policy/step_factor": step_factor(self.pol_opt)}
+        newest = max(4 * c.window, self.cfg.gym_steps_per_iteration * self.cfg.gym.characters * 4)
+        if self.buffer.can_sample(c.window, newest=newest):
+            win = self.buffer.sample(c.batch, c.window, newest=newest).to(self.device)
+            with torch.no_grad():  # eager: a no-grad call of the compiled frame would compile it again
+                terms, _ = world_model_loss(self.models.world_model, win, self.dt)
+            out["world_model/fresh_pos"] = float(terms["pos"])
+            out["world_model/fresh_rot"] = float(terms["rot"])
+        age = self.buffer.age(self.iteration)
+        if age is not None:
+            out["buffer/mean_age_it"], out["buffer/max_age_it"] = age
+        return out
 
     def _record_terms(self, prefix: str, terms: dict, ok: bool) -> dict[str, float]:
         out = {f"{prefix}/{k}": float(v.detach()) for k, v in terms.items()}
@@ -197,7 +290,7 @@ class Trainer:
         for ep, keep in self.collector.drain():
             self.recent_lengths.append(ep.length - 1)
             if keep and bool(torch.isfinite(ep.sim.pos).all()):  # a diverged episode teaches nothing
-                self.buffer.add(ep)
+                self.buffer.add(ep, stamp=self.iteration)
 
     @property
     def normalized_episode_length(self) -> float:
@@ -229,6 +322,9 @@ class Trainer:
             self.iteration += 1
             if self.iteration % max(1, cfg.policy_lag) == 0:
                 self.collector.update_policy(self.models.policy, self.iteration)
+            if cfg.snapshot_every_s > 0 and time.time() - budget.t0 >= self._next_snapshot_s:
+                self.snapshot((time.time() - budget.t0) / 60.0)
+                self._next_snapshot_s += cfg.snapshot_every_s
             return terms
 
         def close() -> None:
@@ -246,7 +342,7 @@ class Trainer:
     def _log(self, terms: dict, budget: Budget) -> None:
         row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
                "normalized_episode_length": self.normalized_episode_length, "buffer_frames": self.buffer.size,
-               **terms}
+               **terms, **self.diagnostics()}
         self.log.write(row, budget, {
             "wm": {k: v for k, v in terms.items() if k.startswith("world_model/")},
             "pol": {k: v for k, v in terms.items() if k.startswith("policy/")}})

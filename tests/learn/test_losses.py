@@ -3,14 +3,32 @@ loss weights calibrate to one."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from supertrack.learn.buffer import Window
 from supertrack.learn.features import FeatureStats, Normalizer
-from supertrack.learn.losses import POLICY_TERMS, REG_TERMS, WORLD_TERMS, LossWeights, policy_loss, world_model_loss
+from supertrack.learn.losses import (
+    POLICY_TERMS,
+    REG_TERMS,
+    WORLD_TERMS,
+    LossWeights,
+    RolloutOptions,
+    cap_window_grads,
+    policy_loss,
+    policy_reference_terms,
+    regulariser_reference,
+    soft_alive,
+    tracking_terms,
+    window_grad_norms,
+    world_model_loss,
+    world_model_reference_terms,
+)
 from supertrack.learn.networks import NetConfig, Policy, WorldModel
 from supertrack.math.quat import quat_from_axis_angle, quat_identity, quat_mul, quat_normalize
+from supertrack.math.targets import ALPHA
 from supertrack.state import BodyState
 
 N, W, B, J = 4, 8, 3, 2
@@ -109,3 +127,119 @@ def test_loss_weights_calibrate_terms_to_one_and_regularisers_to_a_hundredth():
     w2 = LossWeights()
     w2.calibrate({"pos": torch.tensor(0.0)})
     assert w2.weights["pos"] == pytest.approx(1e6)
+
+
+def test_noisy_targets_mask_the_sum_of_offsets_and_noise():
+    """The rollout's PD targets mask offsets + noise to the hinge axis (not the offsets alone, which would give the
+    world model off-axis targets the gym never sends): worked case on a hinge about X."""
+    axes = torch.tensor([[1.0, 0, 0], [1.0, 0, 0]])
+    pol = Policy(B, J, NetConfig(2, 8), Normalizer.empty(16 * B + 3), axes, torch.tensor([True, False]))
+    o = torch.zeros(1, J, 3)
+    noise = torch.tensor([[[0.0, 0.3, 0.0], [0.0, 0.3, 0.0]]])
+    k = quat_identity((1, J))
+    t = pol.noisy_targets(o, noise, k)
+    assert torch.allclose(t[0, 0], quat_identity(()), atol=1e-7)  # the hinge: noise off its axis is dropped
+    angle = ALPHA * 0.3
+    assert torch.allclose(t[0, 1], torch.tensor([math.cos(angle / 2), 0.0, math.sin(angle / 2), 0.0]), atol=1e-6)
+
+
+def test_world_model_reference_is_constant_velocity_extrapolation():
+    """The world model's weights come from a rollout with zero accelerations: zero on constant-velocity motion,
+    and on any window equal to the loss of a model whose net outputs zero (identity normalisers)."""
+    terms = world_model_reference_terms(constant_velocity_window(), DT)
+    assert set(terms) == set(WORLD_TERMS) and all(float(v) < 1e-5 for v in terms.values())
+    win = constant_velocity_window()
+    bent = Window(sim=win.sim.map(lambda t: t + 0.01 * torch.randn_like(t)), kin=win.kin, target_rot=win.target_rot,
+                  target_vel=win.target_vel)
+    bent = Window(sim=BodyState(bent.sim.pos, bent.sim.vel, quat_normalize(bent.sim.rot), bent.sim.ang),
+                  kin=win.kin, target_rot=win.target_rot, target_vel=win.target_vel)
+    ref = world_model_reference_terms(bent, DT)
+    with torch.no_grad():
+        model_terms, _ = world_model_loss(world_model(0.0), bent, DT)
+    for k in WORLD_TERMS:
+        assert float(ref[k]) == pytest.approx(float(model_terms[k]), rel=1e-5)
+        assert float(ref[k]) > 1e-4
+
+
+def test_regulariser_reference_is_the_expectation_at_noise_size():
+    """lreg and sreg references are E||o||^2 = 3 sigma^2 and E||o||_1 = 3 sigma sqrt(2/pi) for o ~ N(0, sigma^2),
+    which a large sample matches; so the regularisers' weights do not depend on the policy's initial output."""
+    sigma = 0.1
+    ref = regulariser_reference(sigma)
+    assert float(ref["lreg"]) == pytest.approx(0.03)
+    assert float(ref["sreg"]) == pytest.approx(0.3 * math.sqrt(2 / math.pi))
+    o = sigma * torch.randn(200_000, 3, generator=torch.Generator().manual_seed(0))
+    assert float((o * o).sum(-1).mean()) == pytest.approx(float(ref["lreg"]), rel=0.01)
+    assert float(o.abs().sum(-1).mean()) == pytest.approx(float(ref["sreg"]), rel=0.01)
+
+
+def test_policy_reference_is_the_recorded_tracking_error():
+    """The policy's reference terms are the recorded simulation against the reference: zero where they agree,
+    equal to tracking_terms of the two otherwise, with the regularisers at noise size."""
+    win = constant_velocity_window()
+    ref = policy_reference_terms(win, 0.1)
+    assert set(ref) == {*POLICY_TERMS, *REG_TERMS}
+    assert all(float(ref[k]) < 1e-6 for k in POLICY_TERMS)
+    moved = Window(sim=win.sim.map(lambda t: t.clone()), kin=win.kin, target_rot=win.target_rot,
+                   target_vel=win.target_vel)
+    moved.sim.pos[..., 2] += 0.1  # every body 10 cm higher: only the heights differ
+    ref = policy_reference_terms(moved, 0.1)
+    assert float(ref["hei"]) == pytest.approx(0.1, abs=1e-5)
+    assert float(ref["lpos"]) < 1e-5 and float(ref["up"]) < 1e-6
+    assert float(ref["hei"]) == pytest.approx(float(tracking_terms(moved.sim[:, 1:], win.kin[:, 1:])["hei"]))
+
+
+def test_soft_alive_and_the_dead_term():
+    """soft_alive is near 1 on the reference, near 0 with the root 1 m low or tipped over; the dead term is the
+    share of frames after the first soft fall, in [0, 1], and only with options.survival."""
+    win = constant_velocity_window()
+    up = soft_alive(win.sim, win.kin)
+    assert up.shape == (N, W) and float(up.min()) > 0.9
+    low = win.sim.map(lambda t: t.clone())
+    low.pos[..., 0, 2] -= 1.0
+    assert float(soft_alive(low, win.kin).max()) < 1e-6
+    tipped = BodyState(win.sim.pos, win.sim.vel, quat_mul(quat_from_axis_angle(torch.tensor([1.0, 0, 0]),
+                                                                                torch.tensor(math.pi / 2)),
+                                                           win.sim.rot), win.sim.ang)
+    assert float(soft_alive(tipped, win.kin).max()) < 0.01
+    torch.manual_seed(0)
+    wm = world_model(0.0).requires_grad_(False)
+    pol = Policy(B, J, NetConfig(2, 32), Normalizer.empty(16 * B + 3), torch.tensor([[1.0, 0, 0]] * J),
+                 torch.zeros(J, dtype=torch.bool))
+    assert "dead" not in policy_loss(pol, wm, win, DT, 0.1, identity_targets)
+    terms = policy_loss(pol, wm, win, DT, 0.1, identity_targets, options=RolloutOptions(survival=True))
+    assert 0.0 <= float(terms["dead"].detach()) < 0.2
+
+
+def test_window_gradient_cap_scales_outlying_windows_to_k_times_the_median():
+    """Forward is the identity; backward leaves windows at or below k x the median norm alone and scales the
+    others down to exactly k x the median."""
+    x = torch.zeros(5, 2, requires_grad=True)
+    y = cap_window_grads(x, 2.0)
+    assert torch.equal(y, x)
+    g = torch.tensor([[1.0, 0], [0, 1.0], [1.0, 0], [0, 100.0], [0.6, 0.8]])
+    y.backward(g)
+    norms = x.grad.norm(dim=1)
+    assert torch.allclose(norms, torch.tensor([1.0, 1.0, 1.0, 2.0, 1.0]))
+    assert torch.allclose(x.grad[3], torch.tensor([0.0, 2.0]))
+
+
+def test_rollout_keeps_per_window_offset_gradients():
+    """With keep_offsets, each frame's offsets keep their gradients, and window_grad_norms gives one norm per
+    window; a window-gradient cap changes the gradient but not the loss."""
+    torch.manual_seed(0)
+    wm = world_model(None).requires_grad_(False)
+    pol = Policy(B, J, NetConfig(2, 32), Normalizer.empty(16 * B + 3), torch.tensor([[1.0, 0, 0]] * J),
+                 torch.zeros(J, dtype=torch.bool))
+    kept: list = []
+    torch.manual_seed(1)
+    terms = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets,
+                        options=RolloutOptions(keep_offsets=kept))
+    sum(terms.values()).backward()
+    assert len(kept) == W - 1
+    norms = window_grad_norms(kept)
+    assert norms.shape == (N,) and bool((norms > 0).all())
+    torch.manual_seed(1)
+    capped = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets,
+                         options=RolloutOptions(window_grad_cap=1.0))
+    assert float(sum(capped.values())) == pytest.approx(float(sum(terms.values())), rel=1e-6)

@@ -1,0 +1,159 @@
+"""How fast and how reliably the policy learns: several seeds, each trained with the real ``train``
+command and evaluated with the real ``eval`` at snapshots taken every few minutes of wall-clock.
+
+Each seed is one ``supertrack train`` process (``--set snapshot_every_s=...``; the minutes count
+from the start of training, compile included), one after the other so each has the machine to
+itself. Its snapshots and its last checkpoint are then evaluated deterministically, two at a
+time (each evaluation is one thread). A seed already trained for the whole budget, and an
+evaluation already written (``evals/<snapshot>.json``), are not run again, so an interrupted
+benchmark picks up where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import statistics
+from pathlib import Path
+
+from supertrack.bench.compare import _cli, _last_json, _start, _stream
+from supertrack.bench.machine import machine_info
+from supertrack.errors import SupertrackError
+from supertrack.learn import checkpoint
+
+THRESHOLDS = (0.5, 0.95)
+HIGHER_IS_BETTER = ("normalized_episode_length", "survival_10s", "survival_60s")
+LOWER_IS_BETTER = ("pos_err_l_m", "rot_err_rad")
+
+
+def figures(ev: dict) -> dict:
+    """The figures a learning curve follows, from one ``eval --json`` result."""
+    return {"normalized_episode_length": ev["normalized_episode_length"],
+            "survival_10s": ev["survival"].get("10s"), "survival_60s": ev["survival"].get("60s"),
+            "pos_err_l_m": ev["pos_err_l_m"], "rot_err_rad": ev["rot_err_rad"]}
+
+
+def first_minutes(curve: list[dict], threshold: float, key: str = "normalized_episode_length") -> float | None:
+    """Minutes of the first point whose ``key`` reaches ``threshold`` (None: never)."""
+    return next((p["minutes"] for p in curve if p[key] is not None and p[key] >= threshold), None)
+
+
+def summarise(curves: dict[str, list[dict]], step_min: float) -> list[dict]:
+    """Median and worst over seeds at each nominal time (points rounded to ``step_min``); worst is the
+    lowest for episode length and survival, the highest for errors."""
+    by_time: dict[float, list[dict]] = {}
+    for curve in curves.values():
+        for p in curve:
+            by_time.setdefault(round(p["minutes"] / step_min) * step_min, []).append(p)
+    out = []
+    for t in sorted(by_time):
+        pts = by_time[t]
+        row: dict = {"minutes": t, "seeds": len(pts)}
+        for k in (*HIGHER_IS_BETTER, *LOWER_IS_BETTER):
+            vals = [p[k] for p in pts if p[k] is not None]
+            if vals:
+                row[f"{k}_median"] = statistics.median(vals)
+                row[f"{k}_worst"] = min(vals) if k in HIGHER_IS_BETTER else max(vals)
+        out.append(row)
+    return out
+
+
+def _trained(run: Path, minutes: float) -> bool:
+    """Whether ``run`` holds a training of the whole budget."""
+    ckpt = run / checkpoint.CHECKPOINT
+    return ckpt.exists() and float(checkpoint.load(ckpt)["seconds"]) >= 60.0 * minutes - 1.0
+
+
+def _points(run: Path) -> list[tuple[str, float]]:
+    """``(checkpoint argument, minutes)`` of every snapshot and of the last checkpoint."""
+    pts = []
+    for snap in sorted((run / "snapshots").glob("*.pt")):
+        pts.append((snap.name, float(checkpoint.load(snap)["minutes"])))
+    pts.append((str(run / checkpoint.CHECKPOINT), float(checkpoint.load(run / checkpoint.CHECKPOINT)["seconds"]) / 60))
+    return pts
+
+
+def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_seconds: float, progress,
+              parallel: int = 2) -> list[dict]:
+    evals = run / "evals"
+    evals.mkdir(exist_ok=True)
+    results: dict[str, dict] = {}
+    todo = []
+    for name, minutes in points:
+        cached = evals / f"{Path(name).stem}.json"
+        if cached.exists():
+            results[name] = json.loads(cached.read_text())
+        else:
+            todo.append((name, minutes, cached))
+    while todo:
+        batch, todo = todo[:parallel], todo[parallel:]
+        procs = []
+        for name, minutes, cached in batch:
+            cmd = _cli("eval", str(run), "--checkpoint", name, "--episodes", str(episodes), "--max-seconds",
+                       str(max_seconds), "--no-plots", "--json")
+            progress(f"[{run.name} eval {minutes:.1f} min] {' '.join(cmd[2:])}")
+            procs.append((name, cached, _start(cmd)))
+        for name, cached, proc in procs:
+            res = _last_json(_stream(proc, f"[{run.name} eval]", lambda m: None), f"eval of {name}")
+            cached.write_text(json.dumps(res))
+            results[name] = res
+    return [{"minutes": round(minutes, 2), **figures(results[name])} for name, minutes in points]
+
+
+def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets: list[str] | None = None,
+                   preset: str = "cpu", snapshot_minutes: float = 2.5, episodes: int = 32,
+                   max_seconds: float = 60.0, first_seed: int = 0, progress=print) -> dict:
+    """Train ``seeds`` seeds for ``minutes`` each and evaluate every snapshot; see the module doc."""
+    if seeds < 1 or minutes <= 0 or snapshot_minutes <= 0:
+        raise SupertrackError("bench learning needs --seeds >= 1, --minutes > 0 and --snapshot-minutes > 0")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sets = list(sets or [])
+    curves: dict[str, list[dict]] = {}
+    iterations: dict[str, int] = {}
+    for seed in range(first_seed, first_seed + seeds):
+        run = out / f"seed{seed}"
+        if _trained(run, minutes):
+            progress(f"[seed{seed}] already trained for {minutes:g} min ({run}); not training again")
+        else:
+            if run.exists():
+                progress(f"[seed{seed}] {run} holds an unfinished training: starting it again")
+                shutil.rmtree(run)
+            cmd = _cli("train", "--data", data, "--preset", preset, "--minutes", str(minutes), "--seed", str(seed),
+                       "--out", str(run), "--set", f"snapshot_every_s={60.0 * snapshot_minutes}",
+                       *[a for s in sets for a in ("--set", s)], "--json")
+            progress(f"[seed{seed}] {' '.join(cmd[2:])}")
+            _stream(_start(cmd), f"[seed{seed}]", progress)
+        iterations[f"seed{seed}"] = int(checkpoint.load(run / checkpoint.CHECKPOINT)["iteration"])
+        curves[f"seed{seed}"] = _evaluate(run, _points(run), episodes, max_seconds, progress)
+
+    per_seed = {}
+    for name, curve in curves.items():
+        per_seed[name] = {"iterations": iterations[name], "final": curve[-1], "curve": curve,
+                          **{f"minutes_to_{t}": first_minutes(curve, t) for t in THRESHOLDS}}
+    reached = {t: [s[f"minutes_to_{t}"] for s in per_seed.values()] for t in THRESHOLDS}
+    from supertrack.eval.plots import plot_learning
+
+    png = plot_learning(curves, out / "learning.png", f"{data}, preset {preset}" + (f", {' '.join(sets)}" if sets
+                                                                                     else ""))
+    result = {
+        "benchmark": "learning", "data": data, "preset": preset, "sets": sets, "minutes": minutes, "seeds": seeds,
+        "eval": {"episodes": episodes, "max_seconds": max_seconds, "deterministic": True},
+        "per_seed": per_seed,
+        "summary": summarise(curves, snapshot_minutes),
+        **{f"minutes_to_{t}_median": _median_or_none(v) for t, v in reached.items()},
+        **{f"minutes_to_{t}_worst": (None if any(x is None for x in v) else max(v)) for t, v in reached.items()},
+        "learning_png": str(png),
+        **machine_info(os.cpu_count() or 1),
+    }
+    (out / "learning.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def _median_or_none(values: list[float | None]) -> float | None:
+    """The median, with a seed that never got there counted as never (None if half or more never did)."""
+    ranked = sorted((math.inf if v is None else v) for v in values)
+    m = statistics.median(ranked) if ranked else math.inf
+    return None if m == math.inf else m

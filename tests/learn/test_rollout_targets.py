@@ -1,0 +1,71 @@
+"""The policy's imagined rollout sends the world model the PD targets that the gym sends MuJoCo for the
+same offsets and noise, hinges included (DeepMimic's knees and elbows, from the shared data)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import SHARED_DATA, synthetic_clip
+
+from supertrack.character.character import Character
+from supertrack.character.reference import build_reference
+from supertrack.character.registry import get_character
+from supertrack.learn.features import Normalizer
+from supertrack.learn.losses import policy_frame
+from supertrack.learn.networks import NetConfig, Policy
+from supertrack.mocap.database import load_database
+from supertrack.sim.gym import Gym, GymConfig
+from supertrack.state import BodyState
+
+
+def _deepmimic(monkeypatch: pytest.MonkeyPatch):
+    if not SHARED_DATA.exists():
+        pytest.skip("needs the shared motion data")
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
+    db = load_database("deepmimic:walk", progress=lambda _: None)
+    ch = get_character("auto", db)
+    return ch, build_reference(db.clips, ch)
+
+
+def _synthetic(_):
+    from supertrack.character.from_skeleton import build_from_skeleton
+
+    clip = synthetic_clip()
+    ch = build_from_skeleton(clip.skeleton, "syn", [clip])
+    return ch, build_reference([clip], ch)
+
+
+class SpyModel:
+    """A world model that records the targets it is given and returns the state unchanged."""
+
+    def step(self, x: BodyState, target_rot: torch.Tensor, target_vel: torch.Tensor, dt: float) -> BodyState:
+        self.target_rot, self.target_vel = target_rot, target_vel
+        return x
+
+
+@pytest.mark.parametrize("make", [_deepmimic, _synthetic], ids=["deepmimic", "synthetic"])
+def test_rollout_targets_equal_the_gyms(make, monkeypatch: pytest.MonkeyPatch):
+    character: Character
+    character, ref = make(monkeypatch)
+    torch.manual_seed(0)
+    pol = Policy(character.num_bodies, character.num_joints, NetConfig(2, 32),
+                 Normalizer.empty(16 * character.num_bodies + 3), character.hinge_axes[1:], character.hinge_mask,
+                 init_scale=30.0)  # large offsets, so that an unmasked sum would differ visibly
+    gym = Gym(character, ref, GymConfig(characters=6, threads=1, compile=False))
+    try:
+        shard = gym.shards[0]
+        sim = shard.sim
+        kin_next, k_rot, k_vel = shard._next
+        noise = 0.1 * torch.randn(6, character.num_joints, 3)
+        with torch.no_grad():
+            o = pol(sim, kin_next)
+            _, gym_rot, gym_vel = shard.control(lambda s, k: o + noise)  # what the Collector's act gives the gym
+            spy = SpyModel()
+            policy_frame(pol, spy, sim, kin_next, k_rot, k_vel, noise, 1 / 60)
+    finally:
+        gym.close()
+    assert torch.allclose(spy.target_rot, gym_rot, atol=1e-5)
+    assert torch.allclose(spy.target_vel, gym_vel)
+    if bool(character.hinge_mask.any()):
+        unmasked = pol.targets(o + noise, k_rot)  # the old rollout's targets
+        assert not torch.allclose(unmasked, gym_rot, atol=1e-3)
