@@ -25,20 +25,24 @@ from supertrack.learn.collector import Collector
 from supertrack.learn.config import TrainConfig, save_yaml, to_dict
 from supertrack.learn.features import FeatureStats, Normalizer, fit_stats
 from supertrack.learn.losses import (
+    POLICY_TERMS,
     LossWeights,
     RolloutOptions,
     policy_frame,
     policy_loss,
     policy_reference_terms,
+    regulariser_reference,
     window_grad_norms,
     world_model_frame,
     world_model_loss,
     world_model_reference_terms,
 )
 from supertrack.learn.networks import Policy, WorldModel
-from supertrack.learn.optim import make_optimizer, step_factor
+from supertrack.learn.optim import OPTIMIZERS, make_optimizer, step_factor
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
+
+LOSS_WEIGHTS = ("reference", "first_batch")
 
 
 @dataclass
@@ -62,11 +66,23 @@ def empty_stats(character: Character) -> FeatureStats:
     return FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer.empty(6 * b))
 
 
+def check_config(cfg: TrainConfig) -> None:
+    """Refuse settings with no meaning, in one line naming the setting."""
+    if cfg.loss_weights not in LOSS_WEIGHTS:
+        raise SupertrackError(f"loss_weights={cfg.loss_weights!r}: one of {list(LOSS_WEIGHTS)}")
+    for name, c in (("world_model", cfg.world_model), ("policy", cfg.policy)):
+        if c.optimizer not in OPTIMIZERS:
+            raise SupertrackError(f"{name}.optimizer={c.optimizer!r}: one of {list(OPTIMIZERS)}")
+    if not 0.0 <= cfg.policy.ema < 1.0:
+        raise SupertrackError(f"policy.ema={cfg.policy.ema}: 0 (off) or a decay in (0, 1)")
+
+
 class Trainer:
     """Owns the loop; the gym runs on a :class:`Collector` thread beside it."""
 
     def __init__(self, cfg: TrainConfig, character: Character, reference: Reference, out: Path,
                  resume: bool = False, progress=print):
+        check_config(cfg)
         self.cfg = cfg
         self.character = character
         self.out = Path(out)
@@ -201,9 +217,12 @@ class Trainer:
         c = self.cfg.world_model
         for _ in range(max(1, c.updates)):
             win = self.buffer.sample(c.batch, c.window).to(self.device)
-            self._calibrate(self.wm_weights, world_model_reference_terms(win, self.dt))
+            if self.cfg.loss_weights == "reference":
+                self._calibrate(self.wm_weights, world_model_reference_terms(win, self.dt))
             with self._autocast():
                 terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
+            if self.cfg.loss_weights == "first_batch":
+                self._calibrate(self.wm_weights, {k: v.detach() for k, v in terms.items()})
             norm = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
             if norm is not None:
                 self.diag["world_model/grad_norm"] = norm
@@ -227,7 +246,8 @@ class Trainer:
         c = self.cfg.policy
         wm = self.models.world_model
         win = self.buffer.sample(c.batch, c.window).to(self.device)
-        self._calibrate(self.pol_weights, policy_reference_terms(win, c.sigma), {"dead": c.survival_weight})
+        if self.cfg.loss_weights == "reference":
+            self._calibrate(self.pol_weights, policy_reference_terms(win, c.sigma), {"dead": c.survival_weight})
         factor = self.policy_lr_factor()
         self.pol_opt.set_lr(c.lr * factor)
         kept: list = []
@@ -237,6 +257,10 @@ class Trainer:
             with self._autocast():
                 terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
                                     lambda kin: joint_targets(self.character, kin), self.pol_frame, options)
+            if self.cfg.loss_weights == "first_batch":
+                first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS}
+                self._calibrate(self.pol_weights, {**first, **regulariser_reference(c.sigma)},
+                                {"dead": c.survival_weight})
             norm = self._apply(self.pol_opt, self.models.policy.net.parameters(), self.pol_weights, terms,
                                c.grad_clip)
         finally:

@@ -3,6 +3,7 @@ non-finite losses are skipped, and a short run() writes its run folder."""
 
 from __future__ import annotations
 
+import copy
 import json
 import statistics
 from pathlib import Path
@@ -14,7 +15,7 @@ from supertrack.character.character import Character
 from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
-from supertrack.learn.config import TrainConfig, load_yaml, preset
+from supertrack.learn.config import TrainConfig, apply_overrides, load_yaml, preset
 from supertrack.learn.networks import NetConfig
 from supertrack.learn.trainer import Trainer
 
@@ -243,3 +244,198 @@ def test_run_with_the_collector_thread_writes_the_run_folder(character: Characte
     state = checkpoint.load(tmp_path / checkpoint.CHECKPOINT)
     assert state["iteration"] == 5 and state["samples"] == result["samples"]
     assert tr.collector.policy_version == 5
+
+
+def test_loss_weights_do_not_depend_on_the_networks_initial_outputs(character: Character, reference: Reference,
+                                                                    tmp_path: Path):
+    """The weights come from model-free references of the first batch: the same with the policy's last layer at
+    x1 or x0.01 of its default initialisation, and with another seed for the networks; the policy with x0.01 starts
+    near plain PD (mean offset component below 0.03: alpha x 0.03 is 3.6 degrees)."""
+    weights = []
+    for scale, net_seed in ((1.0, 0), (0.01, 0), (0.01, 5)):
+        cfg = tiny_config()
+        cfg.policy.init_scale = scale
+        torch.manual_seed(net_seed)
+        tr = Trainer(cfg, character, reference, tmp_path / f"{scale}_{net_seed}", progress=lambda m: None)
+        try:
+            fill(tr)
+            if scale == 0.01:
+                win = tr.buffer.sample(64, 2)
+                with torch.no_grad():
+                    o = tr.models.policy(win.sim[:, 0], win.kin[:, 1])
+                assert float(o.abs().mean()) < 0.03
+            tr.buffer.gen.manual_seed(0)
+            torch.manual_seed(0)
+            train(tr, 1)
+            weights.append((dict(tr.wm_weights.weights), dict(tr.pol_weights.weights)))
+        finally:
+            close(tr)
+    for wm, pol in weights[1:]:
+        assert wm == pytest.approx(weights[0][0]) and pol == pytest.approx(weights[0][1])
+    assert weights[0][1]["lreg"] == pytest.approx(0.01 / 0.03)
+
+
+def test_policy_learning_rate_boost_lasts_until_the_curve_passes_its_mark(character: Character,
+                                                                          reference: Reference, tmp_path: Path):
+    """lr_boost x4 until the training curve first reaches lr_boost_until, then a linear ramp back to x1 over
+    lr_boost_ramp iterations; the optimiser gets lr x factor at each policy step."""
+    cfg = tiny_config()
+    cfg.policy.lr_boost, cfg.policy.lr_boost_until, cfg.policy.lr_boost_ramp = 4.0, 0.5, 10
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        tr.recent_lengths.extend([10] * 5)  # a low curve
+        train(tr, 1)
+        assert tr.policy_lr_factor() == 4.0 and tr.pol_opt.param_groups[0]["lr"] == pytest.approx(4 * cfg.policy.lr)
+        tr.recent_lengths.extend([512] * 200)  # the curve passes the mark at iteration 1
+        assert tr.policy_lr_factor() == 4.0 and tr.boost_ended_at == 1
+        tr.iteration = 6
+        assert tr.policy_lr_factor() == pytest.approx(2.5)
+        tr.recent_lengths.extend([10] * 200)  # falling back does not bring the boost back
+        tr.iteration = 11
+        assert tr.policy_lr_factor() == 1.0
+        tr.iteration = 20
+        assert tr.policy_lr_factor() == 1.0
+    finally:
+        close(tr)
+
+
+def test_policy_weight_average_is_kept_saved_and_restored(character: Character, reference: Reference,
+                                                          tmp_path: Path):
+    """With policy.ema, an average of the policy's weights follows the trained ones (e_t = d e + (1 - d) p), is
+    saved in the checkpoint and restored on resume; without it the checkpoint holds none."""
+    cfg = tiny_config()
+    cfg.policy.ema = 0.5
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        start = snapshot(tr.models.policy)
+        train(tr, 1)
+        after = snapshot(tr.models.policy)
+        ema = tr.policy_ema.state_dict()
+        w = "net.0.weight"
+        assert torch.allclose(ema[w], 0.5 * start[w] + 0.5 * after[w], atol=1e-7)
+        tr.save()
+    finally:
+        close(tr)
+    state = checkpoint.load(tmp_path / checkpoint.CHECKPOINT)
+    assert state_equal(state["policy_ema"], tr.policy_ema.state_dict())
+    back = make_trainer(character, reference, tmp_path, resume=True, cfg=cfg)
+    try:
+        assert state_equal(back.policy_ema.state_dict(), tr.policy_ema.state_dict())
+    finally:
+        close(back)
+    plain = make_trainer(character, reference, tmp_path / "plain")
+    try:
+        assert plain.policy_ema is None and "policy_ema" not in plain.state_dict()
+    finally:
+        close(plain)
+
+
+def test_diagnostics_say_what_tells_the_causes_apart(character: Character, reference: Reference, tmp_path: Path):
+    """After a few iterations the diagnostics hold finite step factors (1 for Adam, RAdam's rectification for
+    RAdam), gradient norms before clipping, per-window gradient norms (max >= median), the world model's error on
+    the newest windows and the buffer's age."""
+    for name in ("adam", "radam"):
+        cfg = tiny_config()
+        cfg.world_model.optimizer = cfg.policy.optimizer = name
+        tr = make_trainer(character, reference, tmp_path / name, cfg=cfg)
+        try:
+            fill(tr)
+            train(tr, 3)
+            d = tr.diagnostics()
+        finally:
+            close(tr)
+        keys = ("world_model/step_factor", "policy/step_factor", "world_model/grad_norm", "policy/grad_norm",
+                "policy/window_grad_max", "policy/window_grad_median", "world_model/fresh_pos",
+                "buffer/mean_age_it", "buffer/max_age_it")
+        assert all(k in d and d[k] == d[k] for k in keys), d
+        assert d["policy/window_grad_max"] >= d["policy/window_grad_median"] > 0
+        assert d["buffer/max_age_it"] == 3.0  # filled at iteration 0, read at iteration 3
+        if name == "adam":
+            assert d["policy/step_factor"] == 1.0
+        else:
+            assert d["policy/step_factor"] == 0.0  # RAdam's 4th step is still un-adapted
+
+
+def test_snapshots_every_few_seconds_of_a_run(character: Character, reference: Reference, tmp_path: Path):
+    """With snapshot_every_s, run() keeps the networks in snapshots/<minutes>min.pt, each with its minutes, and
+    metrics.jsonl rows carry the diagnostics."""
+    cfg = tiny_config()
+    cfg.snapshot_every_s, cfg.log_every_s = 0.5, 0.5
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    tr.run(iterations=30)
+    snaps = sorted((tmp_path / "snapshots").glob("*.pt"))
+    assert snaps, "no snapshot written"
+    minutes = [float(checkpoint.load(p)["minutes"]) for p in snaps]
+    assert minutes == sorted(minutes) and minutes[0] >= 0.5 / 60
+    st = checkpoint.load(snaps[0])
+    assert {"policy", "world_model", "iteration", "config"} <= set(st) and "pol_opt" not in st
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert "policy/grad_norm" in rows[-1] and "buffer/mean_age_it" in rows[-1]
+
+
+def test_a_short_training_run_learns_to_track_better_than_plain_pd(character: Character, reference: Reference,
+                                                                   tmp_path: Path):
+    """Learning, not only falling losses: after 300 iterations on the synthetic character, the policy's tracking
+    loss (the six weighted local terms, no exploration noise, through the trained world model) on windows held
+    back from training is clearly below that of the zero policy (plain PD) on the same windows and world model
+    (by 13% on this seed; the gap grows slowly on the synthetic walk: 16% after 500 iterations)."""
+    from supertrack.character.reference import joint_targets
+    from supertrack.learn.buffer import Buffer
+    from supertrack.learn.losses import POLICY_TERMS, policy_loss
+
+    cfg = tiny_config()
+    cfg.policy.window, cfg.policy.lr = 16, 1e-3
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    held = Buffer(5000, character.num_bodies, character.num_joints, seed=123)
+    try:
+        fill(tr, 2000)
+        while held.size < 1500 or not held.can_sample(16):
+            for ep in tr.gym.step(steps=10):
+                held.add(ep)
+        for i in range(300):
+            train(tr, 1)
+            if i % 25 == 24:  # fresh data from the current policy, as the gym thread would gather
+                with torch.no_grad():
+                    for ep in tr.gym.step(tr.models.policy, steps=8):
+                        tr.buffer.add(ep)
+        win = held.sample(256, 16)
+
+        def tracking(policy) -> float:
+            torch.manual_seed(0)
+            with torch.no_grad():
+                terms = policy_loss(policy, tr.models.world_model, win, tr.dt, 0.0,
+                                    lambda kin: joint_targets(character, kin))
+            return sum(tr.pol_weights.weights[k] * float(terms[k]) for k in POLICY_TERMS)
+
+        zero = copy.deepcopy(tr.models.policy)
+        with torch.no_grad():
+            zero.net[-1].weight.zero_()
+            zero.net[-1].bias.zero_()
+        trained, plain = tracking(tr.models.policy), tracking(zero)
+    finally:
+        close(tr)
+    assert trained < 0.92 * plain, (trained, plain)  # measured: 0.87 x plain (6.13 against 7.02)
+
+
+def test_first_batch_loss_weights_and_bad_settings(character: Character, reference: Reference, tmp_path: Path):
+    """loss_weights=first_batch weighs each main term 1 on the networks' first losses (regularisers still at noise
+    size); an unknown loss_weights, optimizer or EMA decay is one clear error."""
+    cfg = tiny_config()
+    cfg.loss_weights = "first_batch"
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        rows = train(tr, 1)
+    finally:
+        close(tr)
+    for key, w in (("world_model/pos", tr.wm_weights), ("policy/lpos", tr.pol_weights)):
+        assert w.weights[key.split("/")[1]] * rows[0][key] == pytest.approx(1.0, rel=1e-5)
+    assert tr.pol_weights.weights["lreg"] == pytest.approx(0.01 / 0.03)
+    for key, value, match in (("loss_weights", "last", "loss_weights"), ("policy.optimizer", "sgd", "optimizer"),
+                              ("policy.ema", "1.5", "ema")):
+        bad = tiny_config()
+        apply_overrides(bad, [f"{key}={value}"])
+        with pytest.raises(SupertrackError, match=match):
+            make_trainer(character, reference, tmp_path / key, cfg=bad)

@@ -1,0 +1,143 @@
+"""The learning benchmark's orchestration with stand-in processes: seeds one after the other, every snapshot
+evaluated, thresholds and medians/worsts, resumption, the plot."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from supertrack.bench import compare as cmp
+from supertrack.bench import learning as bl
+from supertrack.errors import SupertrackError
+
+
+class FakeProcess:
+    """``train`` writes a checkpoint and snapshots at 1, 2, 3 minutes; ``eval`` prints figures that grow with the
+    snapshot's minutes, faster for higher seeds (seed s: episode length = minutes x (s + 1) / 4, capped at 1)."""
+
+    def __init__(self, cmd: list[str], calls: list[list[str]]):
+        calls.append(cmd)
+        self.args = cmd
+        self.returncode = 0
+        args = cmd[3:]
+        if args[0] == "train":
+            out = Path(args[args.index("--out") + 1])
+            minutes = float(args[args.index("--minutes") + 1])
+            (out / "snapshots").mkdir(parents=True, exist_ok=True)
+            for m in (1.0, 2.0, 3.0):
+                if m < minutes:
+                    torch.save({"minutes": m + 0.01}, out / "snapshots" / f"{m:06.2f}min.pt")
+            torch.save({"seconds": 60.0 * minutes + 0.5, "iteration": 42}, out / "checkpoint.pt")
+            self.stdout = iter(["training...\n", json.dumps({"iterations": 42}) + "\n"])
+        else:
+            run = Path(args[1])
+            name = args[args.index("--checkpoint") + 1]
+            path = Path(name) if Path(name).exists() else run / "snapshots" / name
+            st = torch.load(path)
+            minutes = st.get("minutes", st.get("seconds", 0) / 60)
+            seed = int(run.name.removeprefix("seed"))
+            nel = min(1.0, minutes * (seed + 1) / 4)
+            self.stdout = iter([json.dumps({"normalized_episode_length": nel, "survival": {"10s": nel, "60s": nel / 2},
+                                            "pos_err_l_m": 0.1 / (1 + minutes), "rot_err_rad": 0.2}) + "\n"])
+
+    def wait(self) -> int:
+        return self.returncode
+
+
+@pytest.fixture
+def calls(monkeypatch: pytest.MonkeyPatch) -> list[list[str]]:
+    seen: list[list[str]] = []
+    monkeypatch.setattr(bl, "_start", lambda cmd: FakeProcess(cmd, seen))
+    monkeypatch.setattr(cmp, "_start", lambda cmd: FakeProcess(cmd, seen))
+    return seen
+
+
+def test_seeds_train_in_turn_and_every_snapshot_is_evaluated(calls: list[list[str]], tmp_path: Path):
+    result = bl.bench_learning("deepmimic:walk", 4, 2, tmp_path, sets=["policy.lr=1e-4"], snapshot_minutes=1,
+                               episodes=8, max_seconds=30, progress=lambda m: None)
+    verbs = [c[3] for c in calls]
+    assert verbs == ["train"] + ["eval"] * 4 + ["train"] + ["eval"] * 4
+    train = calls[0]
+    assert train[train.index("--seed") + 1] == "0" and calls[5][calls[5].index("--seed") + 1] == "1"
+    assert "snapshot_every_s=60.0" in train and "policy.lr=1e-4" in train
+    assert all(c[c.index("--episodes") + 1] == "8" and c[c.index("--max-seconds") + 1] == "30"
+               for c in calls if c[3] == "eval")
+    s0, s1 = result["per_seed"]["seed0"], result["per_seed"]["seed1"]
+    assert [p["minutes"] for p in s0["curve"]] == [1.01, 2.01, 3.01, 4.01]
+    # seed0: 0.2525, 0.5025, 0.7525, 1.0 -> first >= 0.5 at 2.01, >= 0.95 at 4.01; seed1 twice as fast.
+    assert s0["minutes_to_0.5"] == 2.01 and s0["minutes_to_0.95"] == 4.01
+    assert s1["minutes_to_0.5"] == 1.01 and s1["minutes_to_0.95"] == 2.01
+    assert result["minutes_to_0.5_worst"] == 2.01 and result["minutes_to_0.5_median"] == pytest.approx(1.51)
+    first = result["summary"][0]
+    assert first["minutes"] == 1 and first["seeds"] == 2
+    assert first["normalized_episode_length_worst"] == pytest.approx(0.2525)
+    assert first["normalized_episode_length_median"] == pytest.approx((0.2525 + 0.505) / 2)
+    assert first["pos_err_l_m_worst"] == pytest.approx(0.1 / 2.01)  # errors: the worst is the largest
+    assert s0["final"]["normalized_episode_length"] == 1.0 and s0["iterations"] == 42
+    assert Path(result["learning_png"]).stat().st_size > 0
+    assert json.loads((tmp_path / "learning.json").read_text())["seeds"] == 2
+    assert result["cpu"] and result["threads"] >= 1
+
+
+def test_finished_seeds_and_evaluations_are_not_run_again(calls: list[list[str]], tmp_path: Path):
+    bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, snapshot_minutes=1, progress=lambda m: None)
+    calls.clear()
+    messages: list[str] = []
+    again = bl.bench_learning("deepmimic:walk", 2, 2, tmp_path, snapshot_minutes=1, progress=messages.append)
+    assert [c[3] for c in calls] == ["train", "eval", "eval"]  # only seed1
+    assert any("already trained" in m for m in messages)
+    assert set(again["per_seed"]) == {"seed0", "seed1"}
+
+
+def test_an_unfinished_training_is_started_again(calls: list[list[str]], tmp_path: Path):
+    run = tmp_path / "seed0"
+    run.mkdir()
+    torch.save({"seconds": 30.0, "iteration": 3}, run / "checkpoint.pt")
+    (run / "stale.txt").write_text("x")
+    messages: list[str] = []
+    bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, snapshot_minutes=1, progress=messages.append)
+    assert [c[3] for c in calls][0] == "train" and not (run / "stale.txt").exists()
+    assert any("unfinished" in m for m in messages)
+
+
+def test_a_seed_that_never_gets_there_has_no_minutes():
+    curve = [{"minutes": 1.0, "normalized_episode_length": 0.2}, {"minutes": 2.0, "normalized_episode_length": 0.4}]
+    assert bl.first_minutes(curve, 0.5) is None
+    assert bl._median_or_none([1.0, None, None]) is None and bl._median_or_none([1.0, 2.0, None]) == 2.0
+
+
+def test_bad_arguments_are_an_error(tmp_path: Path):
+    with pytest.raises(SupertrackError, match="--seeds"):
+        bl.bench_learning("deepmimic:walk", 1, 0, tmp_path)
+
+
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+@pytest.mark.skipif(not SHARED_DATA.exists(), reason="needs the shared motion data")
+def test_train_keeps_snapshots_that_eval_takes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]):
+    """The real commands: `train --set snapshot_every_s=...` keeps snapshots, `eval --checkpoint NAME` evaluates
+    one of them, and a name that is not there is one clear error listing those that are."""
+    from supertrack.cli import main
+
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
+    run = tmp_path / "run"
+    small = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32",
+             "policy.net.units=32", "world_model.batch=16", "policy.batch=8", "policy.window=8",
+             "min_buffer_frames=200", "snapshot_every_s=0.01"]
+    assert main(["train", "--data", "deepmimic:walk", "--iterations", "3", "--out", str(run),
+                 *[a for s in small for a in ("--set", s)]]) == 0
+    snaps = sorted(p.name for p in (run / "snapshots").glob("*.pt"))
+    assert snaps
+    capsys.readouterr()
+    assert main(["eval", str(run), "--checkpoint", snaps[0], "--episodes", "2", "--max-seconds", "1", "--no-plots",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert 0 < res["normalized_episode_length"] <= 1
+    assert main(["eval", str(run), "--checkpoint", "nope.pt"]) == 2
+    err = capsys.readouterr().err
+    assert "no such file" in err and snaps[0] in err
