@@ -67,12 +67,15 @@ def _trained(run: Path, minutes: float) -> bool:
 
 
 def _points(run: Path) -> list[tuple[str, float]]:
-    """``(checkpoint argument, minutes)`` of every snapshot and of the last checkpoint."""
+    """``(checkpoint argument, minutes)`` of every snapshot and of the last checkpoint (a snapshot
+    taken in the run's last seconds is the last checkpoint, and is left out)."""
+    last = float(checkpoint.load(run / checkpoint.CHECKPOINT)["seconds"]) / 60
     pts = []
     for snap in sorted((run / "snapshots").glob("*.pt")):
-        pts.append((snap.name, float(checkpoint.load(snap)["minutes"])))
-    pts.append((str(run / checkpoint.CHECKPOINT), float(checkpoint.load(run / checkpoint.CHECKPOINT)["seconds"]) / 60))
-    return pts
+        minutes = float(checkpoint.load(snap)["minutes"])
+        if last - minutes > 0.1:
+            pts.append((snap.name, minutes))
+    return [*pts, (str(run / checkpoint.CHECKPOINT), last)]
 
 
 def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_seconds: float, progress,

@@ -59,9 +59,9 @@ class TrainConfig:
     gym: GymConfig = field(default_factory=GymConfig)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
-    # Loss weights, set once: "reference" from model-free references of the first batch (constant
-    # velocity for the world model, the recorded PD error for the policy); "first_batch" from the
-    # networks' own first losses (the world model one step old). Regularisers at noise size in both.
+    # Loss weights, set once: "reference" from constant-velocity extrapolation of the first batch
+    # (model-free); "first_batch" from the networks' own first losses (the world model one step
+    # old). Regularisers at noise size in both.
     loss_weights: str = "reference"
     buffer_frames: int = 150_000  # cyclic buffer capacity (Table 1; the cpu preset sizes it to its sample rate)
     min_buffer_frames: int = 2_000  # gather this much before the first update

@@ -1,11 +1,11 @@
 """World-model and policy losses (Algorithms 1 and 2), each returning its named terms.
 
 Terms are L1 means (over batch, frames, bodies and components). Each term's weight is set once,
-from the first batch and from references that no network shapes (``LossWeights.calibrate``): the
-world model's terms weigh 1 for constant-velocity extrapolation of that batch, the policy's six
-tracking terms weigh 1 for the error that plain PD (the recorded simulation) made on it, and the
-offset regularisers weigh ``reg_scale`` for offsets of the size of the exploration noise, so their
-weight does not depend on the policy's initial output.
+from the first batch and from a reference that no network shapes (``LossWeights.calibrate``): the
+world model's and the policy's terms weigh 1 for constant-velocity extrapolation of the batch's
+first state (against the true states, and against the reference), and the offset regularisers
+weigh ``reg_scale`` for offsets of the size of the exploration noise, so that no weight depends on
+how the networks start.
 """
 
 from __future__ import annotations
@@ -63,11 +63,20 @@ def regulariser_reference(sigma: float) -> dict[str, Tensor]:
     return {"lreg": torch.tensor(3 * sigma**2), "sreg": torch.tensor(3 * sigma * math.sqrt(2 / math.pi))}
 
 
-def policy_reference_terms(win: Window, sigma: float) -> dict[str, Tensor]:
-    """The policy's terms for what the gym's policy did in ``win`` (the recorded simulation against
-    the reference), and the regularisers at offsets of the noise's size."""
+def policy_reference_terms(win: Window, dt: float, sigma: float) -> dict[str, Tensor]:
+    """The policy's terms for constant-velocity extrapolation of each window's first simulated state
+    against the reference, and the regularisers at offsets of the noise's size.
+
+    (Weights from plain PD's recorded error instead, small in the first frames after a
+    reference-state start, weigh local positions and rotations 6 to 9 times more against heights
+    and the up vector: measured slower to learn, docs/results.md.)
+    """
     with torch.no_grad():
-        return {**tracking_terms(win.sim[:, 1:], win.kin[:, 1:]), **regulariser_reference(sigma)}
+        x, preds = win.sim[:, 0], []
+        for _ in range(win.kin.pos.shape[1] - 1):
+            x = constant_velocity_frame(None, x, None, None, dt)
+            preds.append(x)
+        return {**tracking_terms(BodyState.stack(preds, dim=1), win.kin[:, 1:]), **regulariser_reference(sigma)}
 
 
 def tracking_terms(pred: BodyState, kin: BodyState) -> dict[str, Tensor]:

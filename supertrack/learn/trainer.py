@@ -247,7 +247,8 @@ class Trainer:
         wm = self.models.world_model
         win = self.buffer.sample(c.batch, c.window).to(self.device)
         if self.cfg.loss_weights == "reference":
-            self._calibrate(self.pol_weights, policy_reference_terms(win, c.sigma), {"dead": c.survival_weight})
+            self._calibrate(self.pol_weights, policy_reference_terms(win, self.dt, c.sigma),
+                            {"dead": c.survival_weight})
         factor = self.policy_lr_factor()
         self.pol_opt.set_lr(c.lr * factor)
         kept: list = []

@@ -173,20 +173,31 @@ def test_regulariser_reference_is_the_expectation_at_noise_size():
     assert float(o.abs().sum(-1).mean()) == pytest.approx(float(ref["sreg"]), rel=0.01)
 
 
-def test_policy_reference_is_the_recorded_tracking_error():
-    """The policy's reference terms are the recorded simulation against the reference: zero where they agree,
-    equal to tracking_terms of the two otherwise, with the regularisers at noise size."""
+def test_policy_reference_is_constant_velocity_extrapolation_against_the_reference():
+    """The policy's reference terms extrapolate each window's first simulated state at constant velocity and
+    compare it with the reference: zero where the motion is that extrapolation, the height offset where the
+    simulation is 10 cm above the reference, equal to tracking_terms of the extrapolation otherwise; regularisers
+    at noise size."""
     win = constant_velocity_window()
-    ref = policy_reference_terms(win, 0.1)
+    ref = policy_reference_terms(win, DT, 0.1)
     assert set(ref) == {*POLICY_TERMS, *REG_TERMS}
-    assert all(float(ref[k]) < 1e-6 for k in POLICY_TERMS)
+    assert all(float(ref[k]) < 1e-5 for k in POLICY_TERMS)
+    assert float(ref["lreg"]) == pytest.approx(0.03)
     moved = Window(sim=win.sim.map(lambda t: t.clone()), kin=win.kin, target_rot=win.target_rot,
                    target_vel=win.target_vel)
     moved.sim.pos[..., 2] += 0.1  # every body 10 cm higher: only the heights differ
-    ref = policy_reference_terms(moved, 0.1)
+    ref = policy_reference_terms(moved, DT, 0.1)
     assert float(ref["hei"]) == pytest.approx(0.1, abs=1e-5)
-    assert float(ref["lpos"]) < 1e-5 and float(ref["up"]) < 1e-6
-    assert float(ref["hei"]) == pytest.approx(float(tracking_terms(moved.sim[:, 1:], win.kin[:, 1:])["hei"]))
+    assert float(ref["lpos"]) < 1e-5 and float(ref["up"]) < 1e-5
+    rest = BodyState(win.sim.pos, torch.zeros_like(win.sim.vel), win.sim.rot, torch.zeros_like(win.sim.ang))
+    still = Window(sim=rest, kin=win.kin, target_rot=win.target_rot, target_vel=win.target_vel)  # stands still
+    frozen = BodyState(win.sim.pos[:, :1].expand_as(win.sim.pos[:, 1:]), still.sim.vel[:, 1:],
+                       win.sim.rot[:, :1].expand_as(win.sim.rot[:, 1:]), still.sim.ang[:, 1:])
+    ref = policy_reference_terms(still, DT, 0.1)
+    expected = tracking_terms(frozen, win.kin[:, 1:])
+    for k in POLICY_TERMS:
+        assert float(ref[k]) == pytest.approx(float(expected[k]), rel=1e-4, abs=1e-7)
+    assert float(ref["lvel"]) > 0.1
 
 
 def test_soft_alive_and_the_dead_term():
