@@ -115,15 +115,16 @@ class Buffer:
                       target_vel=target_vel)
 
     def state_dict(self) -> dict:
-        return {"rows": self.rows, "episode": self.episode, "frame": self.frame, "stamp": self.stamp, "head": self.head,
-                "size": self.size, "episodes_added": self.episodes_added, "frames_added": self.frames_added,
-                "gen": self.gen.get_state()}
+        return {"rows": self.rows, "episode": self.episode, "frame": self.frame, "stamp": self.stamp,
+                "head": self.head, "size": self.size, "episodes_added": self.episodes_added,
+                "frames_added": self.frames_added, "gen": self.gen.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.rows.copy_(state["rows"])
         self.episode.copy_(state["episode"])
         self.frame.copy_(state["frame"])
-        self.stamp.copy_(state["stamp"])
+        if "stamp" in state:  # older buffers carried no stamps
+            self.stamp.copy_(state["stamp"])
         self.head, self.size = int(state["head"]), int(state["size"])
         self.episodes_added, self.frames_added = int(state["episodes_added"]), int(state["frames_added"])
         self.gen.set_state(state["gen"])

@@ -74,7 +74,7 @@ class TrainConfig:
     seed: int = 0
     log_every_s: float = 10.0
     checkpoint_every_s: float = 60.0
-    snapshot_every_s: float = 0.0  # keep the policy every N s of wall-clock in snapshots/ (0: off)
+    snapshot_every_s: float = 0.0  # keep the networks every N s of the run's wall-clock in snapshots/ (0: off)
     max_bad_steps: int = 20  # consecutive non-finite losses before the run stops
 
 

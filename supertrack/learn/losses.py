@@ -68,15 +68,12 @@ def policy_reference_terms(win: Window, dt: float, sigma: float) -> dict[str, Te
     against the reference, and the regularisers at offsets of the noise's size.
 
     (Weights from plain PD's recorded error instead, small in the first frames after a
-    reference-state start, weigh local positions and rotations 6 to 9 times more against heights
-    and the up vector: measured slower to learn, docs/results.md.)
+    reference-state start, weigh local positions and rotations 4 to 6 times more against heights:
+    measured slower to learn, docs/results.md.)
     """
     with torch.no_grad():
-        x, preds = win.sim[:, 0], []
-        for _ in range(win.kin.pos.shape[1] - 1):
-            x = constant_velocity_frame(None, x, None, None, dt)
-            preds.append(x)
-        return {**tracking_terms(BodyState.stack(preds, dim=1), win.kin[:, 1:]), **regulariser_reference(sigma)}
+        _, pred = world_model_loss(None, win, dt, constant_velocity_frame)
+        return {**tracking_terms(pred, win.kin[:, 1:]), **regulariser_reference(sigma)}
 
 
 def tracking_terms(pred: BodyState, kin: BodyState) -> dict[str, Tensor]:

@@ -117,7 +117,8 @@ class Trainer:
             self._restore(self.state)
         self.buffer = Buffer(cfg.buffer_frames, character.num_bodies, character.num_joints, seed=cfg.seed)
         self.snapshots = self.out / "snapshots"
-        self._next_snapshot_s = cfg.snapshot_every_s
+        self._next_snapshot_s = (self.seconds_before // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s \
+            if cfg.snapshot_every_s > 0 else 0.0
         self.gym = Gym(character, reference, cfg.gym)
         self.collector = Collector(self.gym, self.models.policy if self.iteration else None, cfg.policy.sigma,
                                    cfg.keep_fraction, seed=cfg.seed + 1,
@@ -347,9 +348,9 @@ class Trainer:
             self.iteration += 1
             if self.iteration % max(1, cfg.policy_lag) == 0:
                 self.collector.update_policy(self.models.policy, self.iteration)
-            if cfg.snapshot_every_s > 0 and time.time() - budget.t0 >= self._next_snapshot_s:
-                self.snapshot((time.time() - budget.t0) / 60.0)
-                self._next_snapshot_s += cfg.snapshot_every_s
+            if cfg.snapshot_every_s > 0 and self.seconds >= self._next_snapshot_s:  # the run's time, resumes included
+                self.snapshot(self.seconds / 60.0)
+                self._next_snapshot_s = (self.seconds // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s
             return terms
 
         def close() -> None:

@@ -164,3 +164,35 @@ def test_frames_pack_into_one_row_and_split_back():
     assert torch.equal(rows[:, 26 * B :], torch.cat((rot.flatten(-2), vel.flatten(-2)), -1))
     r[0, 0, 0] = 123.0  # a view: writes reach the row
     assert rows[0, 2 * 13 * B] == 123.0
+
+
+def test_newest_windows_come_from_the_last_frames_written_also_across_the_ring():
+    """sample(newest=n) draws windows that start among the n frames written last, wrapping round the ring."""
+    buf = Buffer(capacity=50, bodies=B, joints=J, seed=0)
+    for eid in range(5):
+        buf.add(episode(eid, 12))  # 60 frames into a ring of 50: episode 4 fills rows 48, 49 and 0-9
+    ids, frames = check_windows(buf, 200, 4)
+    assert set(ids.tolist()) > {3.0, 4.0}
+    ids, frames = check_windows_newest(buf, 200, 4, newest=12)
+    assert set(ids.tolist()) == {4.0} and set(frames.tolist()) == set(range(9))  # starts 0-8, across the wrap
+    assert not buf.can_sample(13, newest=12) and buf.can_sample(12, newest=12)
+
+
+def check_windows_newest(buf: Buffer, batch: int, window: int, newest: int) -> tuple[torch.Tensor, torch.Tensor]:
+    w = buf.sample(batch, window, newest=newest)
+    return w.sim.pos[:, 0, 0, 0], w.sim.pos[:, 0, 0, 1]
+
+
+def test_age_counts_iterations_since_each_stored_frame_came_in():
+    """Frames are stamped with the learner's iteration; age is the mean and largest of now - stamp over stored
+    frames, overwritten frames no longer count, and the stamps survive a state round trip."""
+    buf = Buffer(capacity=30, bodies=B, joints=J)
+    assert buf.age(5) is None
+    buf.add(episode(0, 10), stamp=1)
+    buf.add(episode(1, 20), stamp=4)
+    assert buf.age(10) == (pytest.approx((10 * 9 + 20 * 6) / 30), 9.0)
+    buf.add(episode(2, 10), stamp=8)  # overwrites episode 0
+    assert buf.age(10) == (pytest.approx((20 * 6 + 10 * 2) / 30), 6.0)
+    again = Buffer(capacity=30, bodies=B, joints=J)
+    again.load_state_dict(buf.state_dict())
+    assert again.age(10) == buf.age(10)
