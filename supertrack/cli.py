@@ -370,12 +370,15 @@ def cmd_bench_learning(args: argparse.Namespace) -> None:
     for name, s in result["per_seed"].items():
         curve = ", ".join(f"{p['minutes']:.1f} min {p['normalized_episode_length']:.3f}" for p in s["curve"])
         print(f"{name}: {curve}; first >= 0.5 at {s['minutes_to_0.5']} min, >= 0.95 at {s['minutes_to_0.95']} min")
-    f = result["per_seed"]
-    finals = [s["final"] for s in f.values()]
-    print(f"final, median over {len(finals)} seeds: episode length "
-          f"{statistics.median(p['normalized_episode_length'] for p in finals):.3f}, survival at 10 s "
-          f"{statistics.median(p['survival_10s'] for p in finals):.3f}, at 60 s "
-          f"{statistics.median(p['survival_60s'] for p in finals):.3f}; wrote {result['learning_png']}")
+    finals = [s["final"] for s in result["per_seed"].values()]
+
+    def median(key: str) -> str:
+        values = [p[key] for p in finals if p[key] is not None]
+        return f"{statistics.median(values):.3f}" if values else "n/a"
+
+    print(f"final, median over {len(finals)} seeds: episode length {median('normalized_episode_length')}, "
+          f"survival at 10 s {median('survival_10s')}, at 60 s {median('survival_60s')}; "
+          f"wrote {result['learning_png']}")
     if args.json:
         _print_json(result)
 

@@ -74,7 +74,7 @@ class Policy(nn.Module):
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
                  hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0):
-        """``init_scale`` multiplies the last layer's initial weights (and zeroes its bias below 1),
+        """``init_scale`` multiplies the last layer's initial weights (and, unless it is 1, zeroes its bias),
         so that a small value starts the policy near plain PD (zero offsets)."""
         super().__init__()
         self.joints = joints

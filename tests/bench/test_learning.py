@@ -40,7 +40,10 @@ class FakeProcess:
             minutes = st.get("minutes", st.get("seconds", 0) / 60)
             seed = int(run.name.removeprefix("seed"))
             nel = min(1.0, minutes * (seed + 1) / 4)
-            self.stdout = iter([json.dumps({"normalized_episode_length": nel, "survival": {"10s": nel, "60s": nel / 2},
+            survival = {"10s": nel, "60s": nel / 2}
+            if float(args[args.index("--max-seconds") + 1]) < 60:
+                del survival["60s"]
+            self.stdout = iter([json.dumps({"normalized_episode_length": nel, "survival": survival,
                                             "pos_err_l_m": 0.1 / (1 + minutes), "rot_err_rad": 0.2}) + "\n"])
 
     def wait(self) -> int:
@@ -141,3 +144,17 @@ def test_train_keeps_snapshots_that_eval_takes(tmp_path: Path, monkeypatch: pyte
     assert main(["eval", str(run), "--checkpoint", "nope.pt"]) == 2
     err = capsys.readouterr().err
     assert "no such file" in err and snaps[0] in err
+
+
+def test_the_command_prints_each_seed_and_the_json(calls: list[list[str]], tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]):
+    """`supertrack bench learning` prints one line a seed, the medians, and the JSON object last; a horizon under
+    60 s (no survival at 60 s) still prints."""
+    from supertrack.cli import main
+
+    assert main(["bench", "learning", "--minutes", "2", "--seeds", "2", "--snapshot-minutes", "1", "--max-seconds",
+                 "30", "--out", str(tmp_path), "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert any(line.startswith("seed1: 1.0 min") for line in out)
+    assert any(line.startswith("final, median over 2 seeds") and "at 60 s n/a" in line for line in out)
+    assert json.loads(out[-1])["benchmark"] == "learning"
