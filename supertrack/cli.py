@@ -400,29 +400,30 @@ def _add_baseline_parsers(sub, bench) -> None:
     pp.set_defaults(fn=cmd_baseline_ppo)
 
     bc = bench.add_parser("compare", help="SuperTrack and PPO, same budget each, evaluated alike; compare.png")
-    bc.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
-    bc.add_argument("--minutes", type=float, default=30.0, help="training time of each method (default 30)")
+    _add_train_then_eval_args(bc, "compare", 30.0, "each method", 64)
     bc.add_argument("--seed", type=int, default=0, help="seed of both trainings and both evaluations")
-    bc.add_argument("--episodes", type=int, default=64, help="evaluation episodes (default 64)")
-    bc.add_argument("--max-seconds", type=float, default=60.0, help="evaluation horizon (default 60)")
-    bc.add_argument("--out", default=None, help="folder (default runs/compare_<data>_<minutes>min)")
-    bc.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bc.set_defaults(fn=cmd_bench_compare)
+
+
+def _add_train_then_eval_args(parser, name: str, minutes: float, trained: str, episodes: int) -> None:
+    """The arguments the benchmarks that train and then evaluate share."""
+    parser.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
+    parser.add_argument("--minutes", type=float, default=minutes,
+                        help=f"training time of {trained} (default {minutes:g})")
+    parser.add_argument("--episodes", type=int, default=episodes, help=f"evaluation episodes (default {episodes})")
+    parser.add_argument("--max-seconds", type=float, default=60.0, help="evaluation horizon (default 60)")
+    parser.add_argument("--out", default=None, help=f"folder (default runs/{name}_<data>_<minutes>min)")
+    parser.add_argument("--json", action="store_true", help="print a JSON object as the last line")
 
 
 def _add_learning_parser(bench) -> None:
     bl = bench.add_parser("learning", help="several seeds trained with `train`, snapshots evaluated with `eval`")
-    bl.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
-    bl.add_argument("--minutes", type=float, default=15.0, help="training time of each seed (default 15)")
+    _add_train_then_eval_args(bl, "learning", 15.0, "each seed", 32)
     bl.add_argument("--seeds", type=int, default=3, help="seeds, trained one after the other (default 3)")
     bl.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     bl.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="training preset (default cpu)")
     bl.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting (repeatable)")
     bl.add_argument("--snapshot-minutes", type=float, default=2.5, help="minutes between snapshots (default 2.5)")
-    bl.add_argument("--episodes", type=int, default=32, help="evaluation episodes per snapshot (default 32)")
-    bl.add_argument("--max-seconds", type=float, default=60.0, help="evaluation horizon (default 60)")
-    bl.add_argument("--out", default=None, help="folder (default runs/learning_<data>_<minutes>min)")
-    bl.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bl.set_defaults(fn=cmd_bench_learning)
 
 

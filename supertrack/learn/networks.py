@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from supertrack.learn.features import FeatureStats, Normalizer, local, target_features
 from supertrack.math.quat import quat_exp, quat_mul, quat_normalize, quat_rotate
-from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
+from supertrack.math.targets import ALPHA, mask_hinges, masked_pd_targets, pd_targets
 from supertrack.state import BodyState
 
 
@@ -108,4 +108,4 @@ class Policy(nn.Module):
     def noisy_targets(self, offsets: Tensor, noise: Tensor, kin_rot: Tensor) -> Tensor:
         """The PD targets of ``offsets + noise`` with the sum masked to the hinge axes, as the gym
         sends them (the gym masks what its policy and noise give together)."""
-        return self.targets(self.mask(offsets + noise), kin_rot)
+        return masked_pd_targets(offsets + noise, kin_rot, self.hinge_axes, self.hinge_mask, self.alpha)

@@ -218,11 +218,12 @@ class Trainer:
         c = self.cfg.world_model
         for _ in range(max(1, c.updates)):
             win = self.buffer.sample(c.batch, c.window).to(self.device)
-            if self.cfg.loss_weights == "reference":
+            calibrating = not self.wm_weights.calibrated  # the references are computed once, not every step
+            if calibrating and self.cfg.loss_weights == "reference":
                 self._calibrate(self.wm_weights, world_model_reference_terms(win, self.dt))
             with self._autocast():
                 terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
-            if self.cfg.loss_weights == "first_batch":
+            if calibrating and self.cfg.loss_weights == "first_batch":
                 self._calibrate(self.wm_weights, {k: v.detach() for k, v in terms.items()})
             norm = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
             if norm is not None:
@@ -247,7 +248,8 @@ class Trainer:
         c = self.cfg.policy
         wm = self.models.world_model
         win = self.buffer.sample(c.batch, c.window).to(self.device)
-        if self.cfg.loss_weights == "reference":
+        calibrating = not self.pol_weights.calibrated  # the references are computed once, not every step
+        if calibrating and self.cfg.loss_weights == "reference":
             self._calibrate(self.pol_weights, policy_reference_terms(win, self.dt, c.sigma),
                             {"dead": c.survival_weight})
         factor = self.policy_lr_factor()
@@ -259,7 +261,7 @@ class Trainer:
             with self._autocast():
                 terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
                                     lambda kin: joint_targets(self.character, kin), self.pol_frame, options)
-            if self.cfg.loss_weights == "first_batch":
+            if calibrating and self.cfg.loss_weights == "first_batch":
                 first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS}
                 self._calibrate(self.pol_weights, {**first, **regulariser_reference(c.sigma)},
                                 {"dead": c.survival_weight})

@@ -24,3 +24,11 @@ def pd_targets(offsets: Tensor, kin_rot: Tensor, alpha: float = ALPHA) -> Tensor
     ``offsets [..., J, 3]`` (joint-local axis), ``kin_rot [..., J, 4]`` -> ``[..., J, 4]``.
     """
     return quat_mul(quat_exp(0.5 * alpha * offsets), kin_rot)
+
+
+def masked_pd_targets(offsets: Tensor, kin_rot: Tensor, hinge_axes: Tensor, hinge_mask: Tensor,
+                      alpha: float = ALPHA) -> Tensor:
+    """The PD targets the character gets for ``offsets`` (the policy's, plus any exploration noise):
+    hinge offsets masked to their axis first, then :func:`pd_targets`. The gym and the policy's
+    imagined rollout both send these. ``[..., J, 3], [..., J, 4], [J, 3], [J] -> [..., J, 4]``."""
+    return pd_targets(mask_hinges(offsets, hinge_axes, hinge_mask), kin_rot, alpha)

@@ -39,7 +39,7 @@ from torch import Tensor
 from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import Reference
-from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
+from supertrack.math.targets import ALPHA, masked_pd_targets
 from supertrack.state import BodyState, FrameLayout
 
 START_POOL = 1024  # random starts a shard draws and places at a time
@@ -516,8 +516,7 @@ class StepMaths:
 
     def _targets(self, offsets: Tensor, k_rot: Tensor, k_vel: Tensor, sim: BodyState, kin: BodyState):
         c = self.kin.character
-        offsets = mask_hinges(offsets.float(), c.hinge_axes[1:], c.hinge_mask)
-        target_rot = pd_targets(offsets, k_rot, self.cfg.alpha)
+        target_rot = masked_pd_targets(offsets.float(), k_rot, c.hinge_axes[1:], c.hinge_mask, self.cfg.alpha)
         target_vel = k_vel if self.cfg.target_velocity else torch.zeros_like(k_vel)
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
         return target_rot, target_vel, springs, dof_vel, self.frame_layout.pack(sim, kin, target_rot, target_vel)
