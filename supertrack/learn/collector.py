@@ -1,8 +1,14 @@
-"""The gym on its own thread, gathering episodes with a copy of the policy while the networks train.
+"""The gym gathering episodes with a copy of the policy: on its own thread while the networks train,
+or (``inline``) in the learner's own thread, one :meth:`Collector.pull` between training steps.
 
-The learner hands over new weights with :meth:`Collector.update_policy`; the gym thread only reads
-its own copy, under a lock, so it never sees half-copied weights. Finished episodes go into a
-queue that the learner drains into the buffer at each iteration.
+The learner hands over new weights with :meth:`Collector.update_policy`; the gym only reads its
+own copy, under a lock, so it never sees half-copied weights. Finished episodes go into a queue
+that the learner drains into the buffer at each iteration.
+
+Inline, nothing runs beside the learner, so the learner's tensor maths can take every core
+(``learner_threads``) and the gym's physics every core in its turn; on its own thread the gym and
+a multi-threaded learner fight over the cores (OpenMP teams spin while the other thread holds a
+core), which was 4x slower on 2 cores.
 """
 
 from __future__ import annotations
@@ -71,10 +77,24 @@ class Collector:
         self._thread.start()
         return self
 
+    def pull(self) -> None:
+        """One pull of ``steps_per_pull`` gym steps in the caller's thread (the inline mode; not
+        beside a started thread)."""
+        if self._thread.is_alive():
+            raise RuntimeError("Collector.pull() while the gym thread runs: use one or the other")
+        with torch.no_grad():
+            self._pull()
+
+    def _pull(self) -> None:
+        for ep in self.gym.step(self.act, steps=self.steps_per_pull):
+            self.episodes.put((ep, self._keep()))
+        self.samples += self.steps_per_pull * self.gym.num_characters
+
     def stop(self) -> None:
         self._stop.set()
         self._credits.release()
-        self._thread.join(timeout=30)
+        if self._thread.is_alive():
+            self._thread.join(timeout=30)
 
     def _run(self) -> None:
         try:
@@ -84,9 +104,7 @@ class Collector:
                         self._credits.acquire()
                         if self._stop.is_set():
                             break
-                    for ep in self.gym.step(self.act, steps=self.steps_per_pull):
-                        self.episodes.put((ep, self._keep()))
-                    self.samples += self.steps_per_pull * self.gym.num_characters
+                    self._pull()
         except BaseException as e:  # surfaced to the learner by drain()
             self.error = e
 

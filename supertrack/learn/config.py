@@ -71,6 +71,9 @@ class TrainConfig:
     bf16: bool = False  # bfloat16 autocast for the networks on CPU
     compile: bool = True  # torch.compile the one-frame world-model and policy steps (~1 min to compile)
     gym_steps_per_iteration: int = 4  # control steps the gym takes per training iteration (0: free-running)
+    # The gym's steps in the learner's thread between updates (with learner_threads > 1 both phases
+    # take every core in turn) instead of on a thread of their own beside the learner.
+    gym_inline: bool = False
     seed: int = 0
     log_every_s: float = 10.0
     checkpoint_every_s: float = 60.0
@@ -81,14 +84,18 @@ class TrainConfig:
 def preset(name: str) -> TrainConfig:
     """``cpu``: sizes for a 2-core machine; ``paper``: Table 1 exactly."""
     if name == "cpu":
-        # One core for the gym (1 shard of 64 characters), one for the networks; 3 x 256 networks
-        # and small batches keep an iteration near 0.3 s, so 30 minutes give several thousand.
-        # Adam (0.9, 0.95) instead of RAdam, whose rectification damps the first ~2,000 steps; a
-        # buffer that turns over every ~120 iterations at 256 samples an iteration (the paper's
-        # 150,000 frames would hold ~590 iterations of data). README: "Presets" has the figures.
+        # The gym (1 shard of 64 characters) takes its 4 steps in the learner's thread between
+        # updates, and the networks' maths runs on both cores (3.65 it/s against 3.13 with the gym
+        # on a thread of its own and the networks on one core); 3 x 256 networks and small batches
+        # keep an iteration under 0.3 s, so 15 minutes give ~3,000. Adam (0.9, 0.95) instead of
+        # RAdam, whose rectification damps the first ~2,000 steps; a buffer that turns over every
+        # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
+        # iterations of data). README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
             gym=GymConfig(characters=64, threads=1, compile=True),
+            gym_inline=True,
+            learner_threads=2,
             world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3, optimizer="adam",
                                          beta2=0.95),
             policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4, optimizer="adam", beta2=0.95),

@@ -101,12 +101,23 @@ def world_model_frame(model: WorldModel, x: BodyState, t_rot: Tensor, t_vel: Ten
     return model.step(x, t_rot, t_vel, dt)
 
 
-def world_model_loss(model: WorldModel, win: Window, dt: float,
-                     frame=world_model_frame) -> tuple[dict[str, Tensor], BodyState]:
+def world_terms(pred: BodyState, true: BodyState) -> dict[str, Tensor]:
+    """The four world-space terms of Algorithm 1, L1 of ``pred`` against ``true`` (``[N, W, B]`` each)."""
+    return {
+        "pos": (pred.pos - true.pos).abs().mean(),
+        "vel": (pred.vel - true.vel).abs().mean(),
+        "rot": quat_diff_rotvec(pred.rot, true.rot).abs().mean(),
+        "ang": (pred.ang - true.ang).abs().mean(),
+    }
+
+
+def world_model_loss(model: WorldModel, win: Window, dt: float, frame=world_model_frame,
+                     terms=world_terms) -> tuple[dict[str, Tensor], BodyState]:
     """Algorithm 1: from the true ``S_0`` roll the model with the recorded targets over the window.
 
     Returns the terms ``pos, vel, rot, ang`` (L1 against the true states ``S_1 .. S_{W-1}``) and the
-    predicted states ``[N, W-1, B]``.
+    predicted states ``[N, W-1, B]``. ``frame`` and ``terms`` may be compiled versions of
+    :func:`world_model_frame` and :func:`world_terms`.
     """
     sim = win.sim
     w = sim.pos.shape[1]
@@ -116,14 +127,7 @@ def world_model_loss(model: WorldModel, win: Window, dt: float,
         x = frame(model, x, win.target_rot[:, i], win.target_vel[:, i], dt)
         preds.append(x)
     pred = BodyState.stack(preds, dim=1)
-    true = sim[:, 1:]
-    terms = {
-        "pos": (pred.pos - true.pos).abs().mean(),
-        "vel": (pred.vel - true.vel).abs().mean(),
-        "rot": quat_diff_rotvec(pred.rot, true.rot).abs().mean(),
-        "ang": (pred.ang - true.ang).abs().mean(),
-    }
-    return terms, pred
+    return terms(pred, sim[:, 1:]), pred
 
 
 @dataclass
@@ -143,12 +147,14 @@ class RolloutOptions:
 
 
 def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma: float,
-                kin_targets, frame=policy_frame, options: RolloutOptions | None = None) -> dict[str, Tensor]:
+                kin_targets, frame=policy_frame, options: RolloutOptions | None = None,
+                track=tracking_terms) -> dict[str, Tensor]:
     """Algorithm 2: from the true ``S_0`` the policy acts through the (frozen) world model.
 
     ``kin_targets(kin) -> (joint_rot, joint_vel)`` gives the kinematic joint rotations and
     velocities of the window's kinematic states. Returns the six local terms and the two offset
-    regularisers (and ``dead`` with ``options.survival``).
+    regularisers (and ``dead`` with ``options.survival``). ``frame`` and ``track`` may be compiled
+    versions of :func:`policy_frame` and :func:`tracking_terms`.
     """
     opt = options or RolloutOptions()
     kin = win.kin
@@ -169,7 +175,7 @@ def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma
     pred = BodyState.stack(preds, dim=1)
     o = torch.stack(offsets, dim=1)
     terms = {
-        **tracking_terms(pred, kin[:, 1:]),
+        **track(pred, kin[:, 1:]),
         "lreg": (o * o).sum(-1).mean(),
         "sreg": o.abs().sum(-1).mean(),
     }

@@ -32,10 +32,12 @@ from supertrack.learn.losses import (
     policy_loss,
     policy_reference_terms,
     regulariser_reference,
+    tracking_terms,
     window_grad_norms,
     world_model_frame,
     world_model_loss,
     world_model_reference_terms,
+    world_terms,
 )
 from supertrack.learn.networks import Policy, WorldModel
 from supertrack.learn.optim import OPTIMIZERS, make_optimizer, step_factor
@@ -73,6 +75,8 @@ def check_config(cfg: TrainConfig) -> None:
     for name, c in (("world_model", cfg.world_model), ("policy", cfg.policy)):
         if c.optimizer not in OPTIMIZERS:
             raise SupertrackError(f"{name}.optimizer={c.optimizer!r}: one of {list(OPTIMIZERS)}")
+    if cfg.gym_inline and cfg.gym_steps_per_iteration <= 0:
+        raise SupertrackError("gym_inline=true needs gym_steps_per_iteration >= 1 (an inline gym cannot free-run)")
     if not 0.0 <= cfg.policy.ema < 1.0:
         raise SupertrackError(f"policy.ema={cfg.policy.ema}: 0 (off) or a decay in (0, 1)")
 
@@ -108,9 +112,11 @@ class Trainer:
         self.boost_ended_at: int | None = None  # iteration at which the curve first passed lr_boost_until
         self.diag: dict[str, float] = {}  # what tells the causes of slow learning apart (logged)
         self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
-        # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead.
-        self.wm_frame = torch.compile(world_model_frame, dynamic=False) if cfg.compile else world_model_frame
-        self.pol_frame = torch.compile(policy_frame, dynamic=False) if cfg.compile else policy_frame
+        # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead; of the
+        # window-level loss terms, the passes over the whole window (a policy step ~20% faster).
+        compiled = (lambda f: torch.compile(f, dynamic=False)) if cfg.compile else (lambda f: f)
+        self.wm_frame, self.wm_terms = compiled(world_model_frame), compiled(world_terms)
+        self.pol_frame, self.pol_track = compiled(policy_frame), compiled(tracking_terms)
         self.iteration, self.samples_before, self.seconds_before = 0, 0, 0.0
         self.bad_steps = 0
         if self.state:
@@ -222,7 +228,7 @@ class Trainer:
             if calibrating and self.cfg.loss_weights == "reference":
                 self._calibrate(self.wm_weights, world_model_reference_terms(win, self.dt))
             with self._autocast():
-                terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame)
+                terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame, self.wm_terms)
             if calibrating and self.cfg.loss_weights == "first_batch":
                 self._calibrate(self.wm_weights, {k: v.detach() for k, v in terms.items()})
             norm = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
@@ -260,7 +266,8 @@ class Trainer:
         try:
             with self._autocast():
                 terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
-                                    lambda kin: joint_targets(self.character, kin), self.pol_frame, options)
+                                    lambda kin: joint_targets(self.character, kin), self.pol_frame, options,
+                                    self.pol_track)
             if calibrating and self.cfg.loss_weights == "first_batch":
                 first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS}
                 self._calibrate(self.pol_weights, {**first, **regulariser_reference(c.sigma)},
@@ -332,19 +339,26 @@ class Trainer:
         cfg = self.cfg
         budget = Budget.start(minutes, iterations, self.iteration)
         self._t0 = budget.t0
-        self.collector.start()
+        if not cfg.gym_inline:
+            self.collector.start()
 
         def gather() -> None:
             self.progress(f"gathering {cfg.min_buffer_frames} frames before the first update...")
             while self.buffer.size < cfg.min_buffer_frames or not self.buffer.can_sample(cfg.policy.window):
+                if cfg.gym_inline:
+                    self.collector.pull()
+                else:
+                    time.sleep(0.05)
                 self.collect()
-                time.sleep(0.05)
                 if time.time() > budget.deadline:
                     break
             self.collector.throttled = cfg.gym_steps_per_iteration > 0
 
         def step() -> dict:
-            self.collector.allow()
+            if cfg.gym_inline:
+                self.collector.pull()
+            else:
+                self.collector.allow()
             self.collect()
             terms = {**self.world_model_step(), **self.policy_step()}
             self.iteration += 1

@@ -102,3 +102,25 @@ def test_throttled_collector_steps_only_on_credit(gym: Gym):
     finally:
         col.stop()
     assert not col._thread.is_alive() and col.error is None
+
+
+def test_inline_pulls_step_the_gym_in_the_callers_thread(gym: Gym, character: Character, reference: Reference):
+    """Without start(), each pull() takes exactly steps_per_pull gym steps in the caller's thread and queues the
+    episodes that finished; pull() beside a running gym thread is refused."""
+    col = Collector(gym, make_policy(character, reference), sigma=0.1, steps_per_pull=3)
+    got: list[tuple[Episode, bool]] = []
+    pulls = 0
+    while not got and pulls < 400:
+        col.pull()
+        pulls += 1
+        assert col.samples == 3 * N * pulls
+        got += col.drain()
+    assert got and all(kept and ep.length >= 2 for ep, kept in got)
+    assert not col._thread.is_alive()
+    col.stop()  # never started: stop() returns at once
+    threaded = Collector(gym, None, sigma=0.1, steps_per_pull=1, throttled=True).start()
+    try:
+        with pytest.raises(RuntimeError, match="gym thread"):
+            threaded.pull()
+    finally:
+        threaded.stop()

@@ -233,6 +233,7 @@ def test_run_with_the_collector_thread_writes_the_run_folder(character: Characte
     """run(iterations=5) gathers data on the gym thread, trains 5 iterations and leaves config.yaml, character.xml,
     metrics.jsonl (JSON lines) and checkpoint.pt in the run folder."""
     cfg = tiny_config()
+    cfg.gym_inline, cfg.learner_threads = False, 1  # the gym on its own thread (the cpu preset's is inline)
     tr = make_trainer(character, reference, tmp_path, cfg=cfg)
     result = tr.run(iterations=5)
     assert result["iterations"] == 5 and result["samples"] > 0
@@ -244,6 +245,24 @@ def test_run_with_the_collector_thread_writes_the_run_folder(character: Characte
     state = checkpoint.load(tmp_path / checkpoint.CHECKPOINT)
     assert state["iteration"] == 5 and state["samples"] == result["samples"]
     assert tr.collector.policy_version == 5
+
+
+def test_run_with_the_gym_inline_takes_its_steps_between_updates(character: Character, reference: Reference,
+                                                                 tmp_path: Path):
+    """gym_inline=true starts no gym thread: the gym takes gym_steps_per_iteration steps per iteration in the
+    learner's thread (after gathering the first frames the same way); an inline gym that would free-run is refused."""
+    cfg = tiny_config()
+    cfg.gym_inline, cfg.learner_threads = True, 2
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    result = tr.run(iterations=6)
+    assert result["iterations"] == 6 and tr.collector.policy_version == 6
+    assert not tr.collector._thread.is_alive() and tr.collector._thread.ident is None  # never started
+    gathered = result["samples"] - 6 * cfg.gym_steps_per_iteration * cfg.gym.characters
+    assert gathered >= cfg.min_buffer_frames and gathered % (cfg.gym_steps_per_iteration * cfg.gym.characters) == 0
+    bad = tiny_config()
+    apply_overrides(bad, ["gym_inline=true", "gym_steps_per_iteration=0"])
+    with pytest.raises(SupertrackError, match="gym_inline"):
+        make_trainer(character, reference, tmp_path / "bad", cfg=bad)
 
 
 def test_loss_weights_do_not_depend_on_the_networks_initial_outputs(character: Character, reference: Reference,
