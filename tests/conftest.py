@@ -65,6 +65,21 @@ def synthetic_clip(frames: int = 120, fps: float = 60.0, cyclic: bool = False) -
                 source_fps=fps)
 
 
+def deepmimic_walk(monkeypatch: pytest.MonkeyPatch):
+    """The DeepMimic humanoid (hinge knees and elbows) and its walk reference from the shared data
+    (never downloaded); the test is skipped where the shared data is not."""
+    from supertrack.character.reference import build_reference
+    from supertrack.character.registry import get_character
+    from supertrack.mocap.database import load_database
+
+    if not SHARED_DATA.exists():
+        pytest.skip("needs the shared motion data")
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
+    db = load_database("deepmimic:walk", progress=lambda _: None)
+    char = get_character("auto", db)
+    return char, build_reference(db.clips, char, db.weights)
+
+
 @pytest.fixture(autouse=True)
 def keep_torch_threads():
     """Put torch's thread count back after each test (trainers and CLI commands set it)."""

@@ -87,18 +87,20 @@ def preset(name: str) -> TrainConfig:
         # The gym (1 shard of 64 characters) takes its 4 steps in the learner's thread between
         # updates, and the networks' maths runs on both cores (3.65 it/s against 3.13 with the gym
         # on a thread of its own and the networks on one core); 3 x 256 networks and small batches
-        # keep an iteration under 0.3 s, so 15 minutes give ~3,000. Adam (0.9, 0.95) instead of
-        # RAdam, whose rectification damps the first ~2,000 steps; a buffer that turns over every
-        # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
-        # iterations of data). README: "Presets" has the figures.
+        # keep an iteration under 0.3 s, so 15 minutes give ~3,000. Muon on the hidden matrices of
+        # both networks and Adam (0.9, 0.95) on the rest, instead of RAdam, whose rectification
+        # damps the first ~2,000 steps (with Muon the walk balances ~2.5 minutes sooner than with
+        # Adam alone, 3 seeds each); a buffer that turns over every ~120 iterations at 256 samples
+        # an iteration (the paper's 150,000 frames would hold ~590 iterations of data). README:
+        # "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
             gym=GymConfig(characters=64, threads=1, compile=True),
             gym_inline=True,
             learner_threads=2,
-            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3, optimizer="adam",
+            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3, optimizer="muon",
                                          beta2=0.95),
-            policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4, optimizer="adam", beta2=0.95),
+            policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4, optimizer="muon", beta2=0.95),
             buffer_frames=30_000,
         )
     if name == "paper":

@@ -6,14 +6,12 @@ import math
 
 import pytest
 import torch
-from conftest import SHARED_DATA, synthetic_clip, synthetic_skeleton
+from conftest import deepmimic_walk, synthetic_clip, synthetic_skeleton
 
 from supertrack.character.character import Character
 from supertrack.character.from_skeleton import build_from_skeleton
 from supertrack.character.reference import build_reference, clip_on_character
-from supertrack.character.registry import get_character
 from supertrack.math.quat import quat_from_axis_angle, quat_identity, quat_mul
-from supertrack.mocap.database import load_database
 from supertrack.mocap.skeleton import Clip, Skeleton, forward_kinematics
 
 D = torch.float64
@@ -167,12 +165,7 @@ def test_build_reference_needs_clips(character: Character):
 
 def test_hinge_joints_turn_about_their_axis(monkeypatch: pytest.MonkeyPatch):
     """On the DeepMimic humanoid, hinge joint rotations and velocities lie along the hinge axis."""
-    if not SHARED_DATA.exists():
-        pytest.skip("needs the shared motion data")
-    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
-    db = load_database("deepmimic:walk", progress=lambda _: None)
-    ch = get_character("auto", db)
-    ref = build_reference(db.clips, ch)
+    ch, ref = deepmimic_walk(monkeypatch)
     hinge = ch.hinge_mask
     axes = ch.hinge_axes[1:][hinge]  # [H, 3]
     rot = ref.joint_rot[:, hinge]

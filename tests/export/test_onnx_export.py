@@ -14,11 +14,11 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from conftest import SHARED_DATA
+from conftest import SHARED_DATA, deepmimic_walk
 
 from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
-from supertrack.character.reference import Reference, build_reference
+from supertrack.character.reference import Reference
 from supertrack.eval.run import Run
 from supertrack.export.eval_onnx import OnnxOffsets
 from supertrack.export.onnx_export import (
@@ -258,26 +258,13 @@ def random_q(character: Character, n: int, seed: int) -> tuple[torch.Tensor, tor
     return qpos, qvel
 
 
-def deepmimic_character(monkeypatch: pytest.MonkeyPatch) -> tuple[Character, Reference]:
-    """The DeepMimic humanoid (hinge knees and elbows) and its walk reference, from the shared data."""
-    from supertrack.character.registry import get_character
-    from supertrack.mocap.database import load_database
-
-    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
-    db = load_database("deepmimic:walk", progress=lambda _: None)
-    char = get_character("auto", db)
-    return char, build_reference(db.clips, char, db.weights)
-
-
 @pytest.fixture(params=["synthetic", "deepmimic"])
 def any_character(request, character: Character, reference: Reference,
                   monkeypatch: pytest.MonkeyPatch) -> tuple[Character, Reference]:
     """The synthetic character (ball joints) and, where the shared data is, the DeepMimic humanoid (hinges)."""
     if request.param == "synthetic":
         return character, reference
-    if not SHARED_DATA.exists():
-        pytest.skip("needs the shared motion data")
-    return deepmimic_character(monkeypatch)
+    return deepmimic_walk(monkeypatch)
 
 
 def sidecar_of(char: Character) -> dict:
@@ -370,7 +357,7 @@ def test_cli_export_eval_and_bench(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     from supertrack.learn.config import save_yaml
 
     threads = torch.get_num_threads()
-    char, ref = deepmimic_character(monkeypatch)
+    char, ref = deepmimic_walk(monkeypatch)
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     run = make_run(char, ref, run_dir, NetConfig(1, 32))

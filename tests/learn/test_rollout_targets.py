@@ -5,26 +5,15 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import SHARED_DATA, synthetic_clip
+from conftest import deepmimic_walk, synthetic_clip
 
 from supertrack.character.character import Character
 from supertrack.character.reference import build_reference
-from supertrack.character.registry import get_character
 from supertrack.learn.features import Normalizer
 from supertrack.learn.losses import policy_frame
 from supertrack.learn.networks import NetConfig, Policy
-from supertrack.mocap.database import load_database
 from supertrack.sim.gym import Gym, GymConfig
 from supertrack.state import BodyState
-
-
-def _deepmimic(monkeypatch: pytest.MonkeyPatch):
-    if not SHARED_DATA.exists():
-        pytest.skip("needs the shared motion data")
-    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
-    db = load_database("deepmimic:walk", progress=lambda _: None)
-    ch = get_character("auto", db)
-    return ch, build_reference(db.clips, ch)
 
 
 def _synthetic(_):
@@ -43,7 +32,7 @@ class SpyModel:
         return x
 
 
-@pytest.mark.parametrize("make", [_deepmimic, _synthetic], ids=["deepmimic", "synthetic"])
+@pytest.mark.parametrize("make", [deepmimic_walk, _synthetic], ids=["deepmimic", "synthetic"])
 def test_rollout_targets_equal_the_gyms(make, monkeypatch: pytest.MonkeyPatch):
     character: Character
     character, ref = make(monkeypatch)
