@@ -82,7 +82,8 @@ def check_config(cfg: TrainConfig) -> None:
 
 
 class Trainer:
-    """Owns the loop; the gym runs on a :class:`Collector` thread beside it."""
+    """Owns the loop; the gym runs in a :class:`Collector`, inline between updates (``gym_inline``)
+    or on a thread of its own beside the learner."""
 
     def __init__(self, cfg: TrainConfig, character: Character, reference: Reference, out: Path,
                  resume: bool = False, progress=print):
