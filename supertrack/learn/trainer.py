@@ -114,7 +114,7 @@ class Trainer:
         self.diag: dict[str, float] = {}  # what tells the causes of slow learning apart (logged)
         self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
         # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead; of the
-        # window-level loss terms, the passes over the whole window (a policy step ~20% faster).
+        # window-level loss terms, the passes over the whole window.
         compiled = (lambda f: torch.compile(f, dynamic=False)) if cfg.compile else (lambda f: f)
         self.wm_frame, self.wm_terms = compiled(world_model_frame), compiled(world_terms)
         self.pol_frame, self.pol_track = compiled(policy_frame), compiled(tracking_terms)
