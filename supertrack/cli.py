@@ -86,7 +86,8 @@ def build_world(data: str | list[str], characters: int, threads: int, seed: int 
     from supertrack.character.reference import build_reference
     from supertrack.character.registry import get_character
     from supertrack.mocap.database import load_database
-    from supertrack.sim.gym import Gym, GymConfig
+    from supertrack.sim.gym import Gym
+    from supertrack.sim.step import GymConfig
 
     db = load_database(data, units=units)
     char = get_character(character, db)
@@ -185,7 +186,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 def cmd_eval(args: argparse.Namespace) -> None:
     from supertrack.eval.evaluate import EvalConfig, evaluate, evaluate_per_clip, per_clip_line
     from supertrack.eval.run import open_run
-    from supertrack.sim.gym import GymConfig, zero_policy
+    from supertrack.sim.step import GymConfig, zero_policy
 
     _setup_threads(1)
     note = None
@@ -232,7 +233,7 @@ def _eval_plots(result: dict, args: argparse.Namespace, name: str) -> None:
 
     folder = Path(args.run)
     other = result.get("data_note") is not None  # data the run was not trained on: plots of their own
-    tag = ("" if name == "trained" else f"_{name}") + (f"_{_file_tag(args.data)}" if other else "")
+    tag = ("" if name == "trained" else f"_{name}") + (f"_{_data_tag(args.data)}" if other else "")
     if args.per_clip:
         result["per_clip_png"] = str(plot_per_clip(result, folder / f"per_clip{tag}.png",
                                                    f"{name} policy of {folder.name}, each clip alone"
@@ -388,22 +389,18 @@ def cmd_baseline_ppo(args: argparse.Namespace) -> None:
     _finish_training(trainer, args, out)
 
 
-def _file_tag(spec: str) -> str:
-    """A short part of a file name for a data spec: its file or folder stem, options and all."""
+def _data_tag(spec: str) -> str:
+    """A short part of a file or folder name for a data spec: its file or folder stem (``lafan1``,
+    ``deepmimic_walk``), options and all."""
     base, _, options = spec.partition("#")
     stem = Path(base).stem if ("/" in base or "." in base) else base
     return re.sub(r"[^A-Za-z0-9_+.-]+", "_", stem + ("_" + options if options else "")).strip("_")[:60]
 
 
-def _slug(data: str) -> str:
-    """A data spec as part of a folder name."""
-    return data.replace(":", "_").replace("/", "_").replace(",", "+")
-
-
 def cmd_bench_compare(args: argparse.Namespace) -> None:
     from supertrack.bench.compare import compare
 
-    out = args.out or f"runs/compare_{_slug(args.data)}_{args.minutes:g}min"
+    out = args.out or f"runs/compare_{_data_tag(args.data)}_{args.minutes:g}min"
     print(f"bench compare: SuperTrack and PPO on {args.data}, {args.minutes:g} min each; folder {out}", flush=True)
     result = compare(args.data, args.minutes, args.seed, out, args.episodes, args.max_seconds,
                      progress=lambda m: print(m, flush=True))
@@ -417,7 +414,7 @@ def cmd_bench_compare(args: argparse.Namespace) -> None:
 def cmd_bench_learning(args: argparse.Namespace) -> None:
     from supertrack.bench.learning import bench_learning
 
-    out = args.out or f"runs/learning_{_slug(args.data)}_{args.minutes:g}min"
+    out = args.out or f"runs/learning_{_data_tag(args.data)}_{args.minutes:g}min"
     result = bench_learning(args.data, args.minutes, args.seeds, out, args.set, args.preset, args.snapshot_minutes,
                             args.episodes, args.max_seconds, args.first_seed, progress=lambda m: print(m, flush=True))
     for name, s in result["per_seed"].items():

@@ -197,3 +197,15 @@ def test_resume_refuses_what_the_run_fixed_and_new_network_sizes(tmp_path: Path,
                                  "policy.net.units=64"])
     assert "a resumed run keeps its network sizes" in line and "policy 3 x 32" in line
     assert main(["train", "--resume", "--out", str(run), "--iterations", "1"]) == 0
+
+
+def test_data_tags_name_files_and_folders_after_the_data():
+    """The short tag that plot files and default bench folders get: the spec's file or folder stem and
+    its options, in characters a file name may hold."""
+    from supertrack.cli import _data_tag
+
+    assert _data_tag("deepmimic:walk") == "deepmimic_walk"
+    assert _data_tag("deepmimic:walk,run") == "deepmimic_walk_run"
+    assert _data_tag("../shared/data/lafan1") == "lafan1"
+    assert _data_tag("../shared/data/lafan1#exclude=obstacles") == "lafan1_exclude_obstacles"
+    assert _data_tag("takes/dance1_subject1.bvh#seconds=0-30") == "dance1_subject1_seconds_0-30"

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from supertrack.learn.config import build
 from supertrack.learn.networks import NetConfig
 from supertrack.math.targets import ALPHA
-from supertrack.sim.gym import GymConfig
+from supertrack.sim.step import GymConfig
 
 
 @dataclass

@@ -19,7 +19,8 @@ from torch import Tensor
 
 from supertrack.baseline.reward import calibrate_weights, reward, tracking_terms
 from supertrack.learn.networks import Policy
-from supertrack.sim.gym import Gym, GymShard
+from supertrack.sim.gym import Gym
+from supertrack.sim.shard import GymShard
 from supertrack.state import BodyState
 
 

@@ -167,32 +167,35 @@ class PPOTrainer:
 
     def run(self, minutes: float | None = None, iterations: int | None = None) -> dict:
         """Train until the time or iteration budget (of this call) is spent, or Ctrl-C."""
-        cfg = self.cfg
         budget = Budget.start(minutes, iterations, self.iteration)
         self._t0 = budget.t0
-        if self.env.weights is None:
-            w = self.env.calibrate(cfg.calibration_steps)
-            self.progress("reward weights from the zero policy: " + " ".join(f"{k}={v:.3g}" for k, v in w.items()))
-        obs = self.env.get_observations()
-        self.alg.train_mode()
-
-        def step() -> dict:
-            nonlocal obs
-            obs, terms = self.iterate(obs)
-            if not all(math.isfinite(v) for v in terms.values()):
-                raise SupertrackError(f"iteration {self.iteration}: non-finite PPO losses {terms}; the last "
-                                      f"good checkpoint is in {self.out}")
-            return terms
-
         try:
-            logged = drive(budget, lambda: self.iteration, step, lambda t: self._log(t, budget), self.save,
-                           self.gym.close, cfg.log_every_s, cfg.checkpoint_every_s, self.progress)
+            logged = drive(self, budget, self.cfg.log_every_s, self.cfg.checkpoint_every_s, self.progress)
         finally:
             self.log.close()
         return {"iterations": self.iteration, "samples": self.samples,
                 "normalized_episode_length": self.env.normalized_episode_length, **logged}
 
-    def _log(self, terms: dict, budget: Budget) -> None:
+    def prepare(self, budget: Budget) -> None:
+        """The reward's weights from the zero policy (on a fresh run), and the first observations."""
+        if self.env.weights is None:
+            w = self.env.calibrate(self.cfg.calibration_steps)
+            self.progress("reward weights from the zero policy: " + " ".join(f"{k}={v:.3g}" for k, v in w.items()))
+        self._obs = self.env.get_observations()
+        self.alg.train_mode()
+
+    def step(self) -> dict:
+        """One PPO iteration (:meth:`iterate`); non-finite losses stop the run."""
+        self._obs, terms = self.iterate(self._obs)
+        if not all(math.isfinite(v) for v in terms.values()):
+            raise SupertrackError(f"iteration {self.iteration}: non-finite PPO losses {terms}; the last "
+                                  f"good checkpoint is in {self.out}")
+        return terms
+
+    def close(self) -> None:
+        self.gym.close()
+
+    def write_log(self, terms: dict, budget: Budget) -> None:
         row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
                "normalized_episode_length": self.env.normalized_episode_length, **terms}
         self.log.write(row, budget, {"ppo": terms})

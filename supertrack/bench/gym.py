@@ -20,7 +20,9 @@ from mujoco import rollout
 
 from supertrack.bench.machine import machine_info
 from supertrack.learn.buffer import Buffer
-from supertrack.sim.gym import Episode, Gym, ShardClock, run_physics, zero_policy
+from supertrack.sim.gym import Gym
+from supertrack.sim.shard import Episode, ShardClock, run_physics
+from supertrack.sim.step import zero_policy
 
 GYM_CHUNK = 90  # control steps of the gym between baseline chunks
 RAW_CHUNK = 45  # control steps of the baseline per chunk

@@ -26,7 +26,8 @@ import torch
 
 from supertrack.bench.machine import machine_info
 from supertrack.eval.run import Run
-from supertrack.export.onnx_export import reference_targets, write_policy
+from supertrack.export.graph import reference_targets
+from supertrack.export.onnx_export import write_policy
 from supertrack.export.runtime import OnnxPolicy
 from supertrack.learn.networks import NetConfig, Policy
 from supertrack.state import BodyState

@@ -14,7 +14,8 @@ from supertrack.bench.machine import machine_info
 from supertrack.eval.run import Run
 from supertrack.learn.buffer import Buffer
 from supertrack.learn.collector import Collector
-from supertrack.sim.gym import Gym, GymConfig
+from supertrack.sim.gym import Gym
+from supertrack.sim.step import GymConfig
 
 HORIZONS = (8, 32)
 

@@ -27,6 +27,40 @@ from supertrack.state import BodyState
 
 
 @dataclass
+class KinematicFrame:
+    """The reference at a batch of ``(clip, t)``: what a control step tracks and builds PD targets from.
+
+    Fields:
+        kin: ``[N, B]`` world body states K.
+        joint_rot: ``[N, J, 4]`` joint rotations, body ``j+1`` in its parent's frame.
+        joint_vel: ``[N, J, 3]`` joint angular velocities in the child body's frame (rad/s).
+    """
+
+    kin: BodyState
+    joint_rot: Tensor
+    joint_vel: Tensor
+
+    def map(self, fn) -> KinematicFrame:
+        """Apply ``fn`` to every tensor (indexing rows, cloning, ...)."""
+        return KinematicFrame(self.kin.map(fn), fn(self.joint_rot), fn(self.joint_vel))
+
+    def __getitem__(self, idx) -> KinematicFrame:
+        return self.map(lambda t: t[idx])
+
+    def __setitem__(self, idx, value: KinematicFrame) -> None:
+        """Overwrite rows ``idx`` in place with ``value``'s."""
+        for name in ("pos", "vel", "rot", "ang"):
+            getattr(self.kin, name)[idx] = getattr(value.kin, name)
+        self.joint_rot[idx] = value.joint_rot
+        self.joint_vel[idx] = value.joint_vel
+
+    @staticmethod
+    def cat(frames: list[KinematicFrame]) -> KinematicFrame:
+        return KinematicFrame(BodyState.cat([f.kin for f in frames]), torch.cat([f.joint_rot for f in frames]),
+                              torch.cat([f.joint_vel for f in frames]))
+
+
+@dataclass
 class Reference:
     """Reference frames of many clips on one character, concatenated over clips.
 
@@ -75,12 +109,12 @@ class Reference:
         shift = cycles.to(self.carry.dtype)[:, None] * self.carry[clip]
         return self.clip_start[clip] + local, shift
 
-    def lookup(self, clip: Tensor, t: Tensor) -> tuple[BodyState, Tensor, Tensor]:
+    def lookup(self, clip: Tensor, t: Tensor) -> KinematicFrame:
         """Kinematic state, joint rotations and joint velocities at ``(clip, t)``, batch ``[N]``."""
         row, shift = self.frame_index(clip, t)
         s = self.state[row]
         s = BodyState(s.pos + shift[:, None, :], s.vel, s.rot, s.ang)
-        return s, self.joint_rot[row], self.joint_vel[row]
+        return KinematicFrame(s, self.joint_rot[row], self.joint_vel[row])
 
 
 def _central_diff(x: Tensor, prev: Tensor, nxt: Tensor, fps: float) -> Tensor:

@@ -28,7 +28,8 @@ from supertrack.character.character import Character
 from supertrack.character.reference import Reference, joint_targets
 from supertrack.learn.features import local
 from supertrack.math.quat import quat_angle
-from supertrack.sim.gym import GymConfig, GymShard, Policy, has_diverged, has_fallen
+from supertrack.sim.shard import GymShard
+from supertrack.sim.step import GymConfig, Policy, has_diverged, has_fallen
 from supertrack.state import BodyState
 
 SURVIVAL_TIMES_S = (5, 10, 30, 60)
@@ -61,7 +62,8 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     head = character.head
     with torch.no_grad():
         for f in range(frames):
-            kin_next, _, _ = shard.control(policy)
+            kin_next = shard.kin_next
+            shard.control(policy)
             sim = shard.advance()
             age += alive.long()
             fallen = has_fallen(sim.pos, kin_next.pos[:, head, 2], head, age, gym_cfg) | has_diverged(sim.pos)

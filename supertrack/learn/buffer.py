@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from supertrack.sim.gym import Episode
+from supertrack.sim.shard import Episode
 from supertrack.state import BodyState, FrameLayout
 
 

@@ -22,7 +22,8 @@ import threading
 import torch
 
 from supertrack.learn.networks import Policy
-from supertrack.sim.gym import Episode, Gym
+from supertrack.sim.gym import Gym
+from supertrack.sim.shard import Episode
 from supertrack.state import BodyState
 
 

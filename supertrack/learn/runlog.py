@@ -9,6 +9,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 
 @dataclass
@@ -78,31 +79,49 @@ def _tensorboard(path: Path):
     return SummaryWriter(str(path))
 
 
-def drive(budget: Budget, iteration, step, log, save, close, log_every_s: float, checkpoint_every_s: float,
-          progress=print, prepare=None) -> dict:
-    """The loop both trainers share: ``prepare()``, then ``step() -> terms`` while the budget lasts
-    (``iteration()`` tells where it is), ``log(terms)`` and ``save()`` on their cadences; on the way
-    out (budget spent, Ctrl-C or an error) ``close()``, a last log line and a checkpoint. Returns the
-    last terms."""
+class Loop(Protocol):
+    """A trainer, as :func:`drive` runs it."""
+
+    iteration: int
+
+    def prepare(self, budget: Budget) -> None:
+        """Work before the first step (gathering data, calibrating), within ``budget``."""
+
+    def step(self) -> dict:
+        """One training iteration; returns its loss terms by name."""
+
+    def write_log(self, terms: dict, budget: Budget) -> None:
+        """One row of ``metrics.jsonl`` and TensorBoard, and the progress line."""
+
+    def save(self) -> None:
+        """Write the checkpoint."""
+
+    def close(self) -> None:
+        """Stop what runs beside the loop (the gym)."""
+
+
+def drive(loop: Loop, budget: Budget, log_every_s: float, checkpoint_every_s: float, progress=print) -> dict:
+    """The loop both trainers share: ``prepare``, then while the budget lasts ``step``, a log row
+    every ``log_every_s`` and a checkpoint every ``checkpoint_every_s``; on the way out (budget
+    spent, Ctrl-C or an error) ``close``, a last log row and a checkpoint. Returns the last terms."""
     last_log = last_ckpt = time.time()
     terms: dict = {}
     try:
-        if prepare is not None:
-            prepare()
-        while budget.running(iteration()):
-            terms = step()
+        loop.prepare(budget)
+        while budget.running(loop.iteration):
+            terms = loop.step()
             now = time.time()
             if now - last_log >= log_every_s:
-                log(terms)
+                loop.write_log(terms, budget)
                 last_log = now
             if now - last_ckpt >= checkpoint_every_s:
-                save()
+                loop.save()
                 last_ckpt = now
     except KeyboardInterrupt:
         progress("interrupted: saving the checkpoint")
     finally:
-        close()
+        loop.close()
         if terms:
-            log(terms)
-        save()
+            loop.write_log(terms, budget)
+        loop.save()
     return terms

@@ -366,39 +366,11 @@ class Trainer:
     # -- loop ---------------------------------------------------------------------------------
     def run(self, minutes: float | None = None, iterations: int | None = None) -> dict:
         """Train until the time or iteration budget (of this call) is spent, or Ctrl-C."""
-        cfg = self.cfg
         budget = Budget.start(minutes, iterations, self.iteration)
         self._t0 = budget.t0
         self.collector.start()
-
-        def gather() -> None:
-            self.progress(f"gathering {cfg.min_buffer_frames} frames before the first update...")
-            while self.buffer.size < cfg.min_buffer_frames or not self.buffer.can_sample(cfg.policy.window):
-                self.collector.feed()
-                self.collect(wait_s=0.05)
-                if time.time() > budget.deadline:
-                    break
-            self.collector.throttled = cfg.gym_steps_per_iteration > 0
-
-        def step() -> dict:
-            self.collector.feed()
-            self.collect()
-            terms = {**self.world_model_step(), **self.policy_step()}
-            self.iteration += 1
-            if self.iteration % max(1, cfg.policy_lag) == 0:
-                self.collector.update_policy(self.models.policy, self.iteration)
-            if cfg.snapshot_every_s > 0 and self.seconds >= self._next_snapshot_s:  # the run's time, resumes included
-                self.snapshot(self.seconds / 60.0)
-                self._next_snapshot_s = (self.seconds // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s
-            return terms
-
-        def close() -> None:
-            self.collector.stop()
-            self.gym.close()
-
         try:
-            logged = drive(budget, lambda: self.iteration, step, lambda t: self._log(t, budget), self.save,
-                           close, cfg.log_every_s, cfg.checkpoint_every_s, self.progress, prepare=gather)
+            logged = drive(self, budget, self.cfg.log_every_s, self.cfg.checkpoint_every_s, self.progress)
         finally:
             self.log.close()
         return {"iterations": self.iteration, "samples": self.samples,
@@ -406,7 +378,37 @@ class Trainer:
                 "best_curve": self.best_curve if math.isfinite(self.best_curve) else None,
                 "max_rss_mb": max_rss_mb(), **logged}
 
-    def _log(self, terms: dict, budget: Budget) -> None:
+    def prepare(self, budget: Budget) -> None:
+        """Gather ``min_buffer_frames`` (and one policy window) before the first update."""
+        cfg = self.cfg
+        self.progress(f"gathering {cfg.min_buffer_frames} frames before the first update...")
+        while self.buffer.size < cfg.min_buffer_frames or not self.buffer.can_sample(cfg.policy.window):
+            self.collector.feed()
+            self.collect(wait_s=0.05)
+            if time.time() > budget.deadline:
+                break
+        self.collector.throttled = cfg.gym_steps_per_iteration > 0
+
+    def step(self) -> dict:
+        """One iteration: collect -> world-model step -> policy step, then the gym's copy of the
+        policy refreshed and, on its cadence, a snapshot."""
+        cfg = self.cfg
+        self.collector.feed()
+        self.collect()
+        terms = {**self.world_model_step(), **self.policy_step()}
+        self.iteration += 1
+        if self.iteration % max(1, cfg.policy_lag) == 0:
+            self.collector.update_policy(self.models.policy, self.iteration)
+        if cfg.snapshot_every_s > 0 and self.seconds >= self._next_snapshot_s:  # the run's time, resumes included
+            self.snapshot(self.seconds / 60.0)
+            self._next_snapshot_s = (self.seconds // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s
+        return terms
+
+    def close(self) -> None:
+        self.collector.stop()
+        self.gym.close()
+
+    def write_log(self, terms: dict, budget: Budget) -> None:
         row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),
                "normalized_episode_length": self.normalized_episode_length, "buffer_frames": self.buffer.size,
                **terms, **self.diagnostics()}

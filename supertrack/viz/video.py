@@ -10,7 +10,7 @@ import torch
 
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
-from supertrack.sim.gym import GymShard
+from supertrack.sim.shard import GymShard
 from supertrack.viz.render import GHOST_RGBA, PREDICTION_RGBA, Scene, write_video
 
 VIDEO_FPS = 30.0
@@ -32,9 +32,9 @@ def _shard(run: Run, clip: str | None, seed: int = 0) -> tuple[GymShard, int]:
 def _act(run: Run, shard: GymShard, policy=None):
     """One deterministic control step; returns the PD targets used."""
     with torch.no_grad():
-        _, t_rot, t_vel = shard.control(policy or run.models.policy)
+        targets = shard.control(policy or run.models.policy)
     shard.advance()
-    return t_rot, t_vel
+    return targets.rot, targets.vel
 
 
 def _qpos(shard: GymShard) -> np.ndarray:
@@ -69,8 +69,7 @@ def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: in
     for i in range(steps):
         _act(run, shard)
         if i % every == 0:
-            kin, _, _ = shard.kinematic(0)
-            scene.set_puppet(0, kin[0])
+            scene.set_puppet(0, shard.kinematic(0).kin[0])
             frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap)"))
         ref = run.reference
         if not bool(ref.cyclic[c]) and int(shard.t[0]) >= int(ref.clip_len[c]) - 1:

@@ -12,7 +12,8 @@ from supertrack.character.reference import Reference
 from supertrack.learn.features import fit_stats
 from supertrack.learn.losses import POLICY_TERMS
 from supertrack.learn.networks import NetConfig, Policy
-from supertrack.sim.gym import Gym, GymConfig
+from supertrack.sim.gym import Gym
+from supertrack.sim.step import GymConfig
 
 N = 6
 
@@ -36,7 +37,7 @@ def test_observations_are_the_policy_input(env: TrackingEnv, character: Characte
     assert obs.shape == (N, 2 * (16 * character.num_bodies + 3))
     shard = env.gym.shards[1]
     rows = env.slices[1]
-    assert torch.allclose(obs[rows], env.features.features(shard.sim, shard.kinematic(1)[0]))
+    assert torch.allclose(obs[rows], env.features.features(shard.sim, shard.kinematic(1).kin))
 
 
 def test_step_rewards_each_character_on_its_new_state(env: TrackingEnv):

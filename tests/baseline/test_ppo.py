@@ -18,7 +18,7 @@ from supertrack.learn import checkpoint
 from supertrack.learn.config import to_dict
 from supertrack.learn.features import fit_stats
 from supertrack.math.targets import mask_hinges
-from supertrack.sim.gym import GymConfig
+from supertrack.sim.step import GymConfig
 
 
 def tiny_config(seed: int = 0) -> PPOConfig:
@@ -62,7 +62,7 @@ def test_the_checkpoint_policy_is_the_actors_mean(character: Character, referenc
                 p.add_(0.05 * torch.randn_like(p))
         policy = copy_actor_into(build_policy(tr.cfg, character, fit_stats(reference, character).state), actor)
         shard = tr.gym.shards[0]
-        kin_next = shard.kinematic(1)[0]
+        kin_next = shard.kinematic(1).kin
         with torch.no_grad():
             mean = actor(tr.env.get_observations()).reshape(8, -1, 3)
             expected = mask_hinges(mean, character.hinge_axes[1:], character.hinge_mask)

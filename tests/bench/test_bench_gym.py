@@ -7,7 +7,8 @@ import pytest
 from supertrack.bench.gym import bench_gym
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
-from supertrack.sim.gym import Gym, GymConfig
+from supertrack.sim.gym import Gym
+from supertrack.sim.step import GymConfig
 
 
 @pytest.fixture

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
-from conftest import SHARED_DATA, synthetic_clip
+from conftest import SHARED_DATA, synthetic_clip, write_synthetic_deepmimic
 
 from supertrack.character.character import Character
 from supertrack.character.kinematics import JointLayout, Kinematics
@@ -18,7 +19,6 @@ from supertrack.character.registry import CHARACTERS, get_character
 from supertrack.errors import SupertrackError
 from supertrack.mocap.database import Database, load_database
 
-needs_data = pytest.mark.skipif(not SHARED_DATA.exists(), reason="needs the shared motion data")
 STEPS = 240  # one second at 240 Hz
 JOINT_TYPES = {"free": mujoco.mjtJoint.mjJNT_FREE, "ball": mujoco.mjtJoint.mjJNT_BALL,
                "hinge": mujoco.mjtJoint.mjJNT_HINGE}
@@ -30,7 +30,12 @@ def synthetic_database() -> Database:
     return Database([clip], [clip.duration], [{"bvh", clip.name}], kind="bvh")
 
 
-def deepmimic_database(monkeypatch: pytest.MonkeyPatch) -> Database:
+def synthetic_deepmimic_database(tmp_path: Path) -> Database:
+    """The synthetic DeepMimic motion (hinge knees and elbows) on the embedded humanoid3d character."""
+    return load_database(str(write_synthetic_deepmimic(tmp_path)), progress=lambda _: None)
+
+
+def deepmimic_database(monkeypatch: pytest.MonkeyPatch, _=None) -> Database:
     """deepmimic:walk from the shared data (never downloaded)."""
     if not SHARED_DATA.exists():
         pytest.skip("needs the shared motion data")
@@ -38,7 +43,7 @@ def deepmimic_database(monkeypatch: pytest.MonkeyPatch) -> Database:
     return load_database("deepmimic:walk", progress=lambda _: None)
 
 
-def cmu_database(monkeypatch: pytest.MonkeyPatch) -> Database:
+def cmu_database(monkeypatch: pytest.MonkeyPatch, _=None) -> Database:
     """CMU 131_01 (a real BVH skeleton with dropped joints) from the shared data."""
     if not SHARED_DATA.exists():
         pytest.skip("needs the shared motion data")
@@ -46,9 +51,10 @@ def cmu_database(monkeypatch: pytest.MonkeyPatch) -> Database:
 
 
 # Every registered character with the databases it is tested on.
-CASES: dict[str, dict[str, Callable[[pytest.MonkeyPatch], Database]]] = {
-    "deepmimic_humanoid": {"deepmimic_walk": deepmimic_database},
-    "from_skeleton": {"synthetic": lambda _: synthetic_database(), "cmu_131_01": cmu_database},
+CASES: dict[str, dict[str, Callable[[pytest.MonkeyPatch, Path], Database]]] = {
+    "deepmimic_humanoid": {"deepmimic_synthetic": lambda _, tmp: synthetic_deepmimic_database(tmp),
+                           "deepmimic_walk": deepmimic_database},
+    "from_skeleton": {"synthetic": lambda *_: synthetic_database(), "cmu_131_01": cmu_database},
 }
 
 
@@ -74,10 +80,10 @@ def lifted_reference_pose(character: Character, db: Database, model: mujoco.MjMo
 
 @pytest.mark.parametrize("name, case", [(n, c) for n, cs in CASES.items() for c in cs],
                          ids=[f"{n}-{c}" for n, cs in CASES.items() for c in cs])
-def test_build_and_step_every_character(name: str, case: str, monkeypatch: pytest.MonkeyPatch):
+def test_build_and_step_every_character(name: str, case: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
     """Every registered character builds, has sizes that agree with MuJoCo, and holds a reference pose
     under its own PD springs for 240 physics steps without NaNs or blowing up."""
-    db = CASES[name][case](monkeypatch)
+    db = CASES[name][case](monkeypatch, tmp_path)
     ch = CHARACTERS[name](db)
     m = mujoco.MjModel.from_xml_string(ch.mjcf)
     lay = JointLayout.of(ch)
@@ -126,10 +132,9 @@ def test_deepmimic_humanoid_needs_deepmimic_data():
         get_character("deepmimic_humanoid", synthetic_database())
 
 
-@needs_data
-def test_deepmimic_humanoid_layout(monkeypatch: pytest.MonkeyPatch):
+def test_deepmimic_humanoid_layout(tmp_path: Path):
     """The humanoid has 13 bodies (wrists folded into the forearms), hinge knees and elbows, 45 kg, head 'neck'."""
-    db = deepmimic_database(monkeypatch)
+    db = synthetic_deepmimic_database(tmp_path)
     ch = get_character("auto", db)
     assert ch.name == "deepmimic_humanoid" and ch.num_bodies == 13
     assert "right_wrist" not in ch.body_names and "left_wrist" not in ch.body_names

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from conftest import SHARED_DATA, synthetic_clip
+from conftest import SHARED_DATA, synthetic_clip, synthetic_deepmimic
 
 from supertrack.character.character import Character
 from supertrack.character.from_skeleton import build_from_skeleton
@@ -34,13 +34,14 @@ def deepmimic_character(monkeypatch: pytest.MonkeyPatch) -> Character:
     return get_character("deepmimic_humanoid", load_database("deepmimic:walk", progress=lambda _: None))
 
 
-CHARACTERS = {"synthetic": lambda _: synthetic_character(), "deepmimic": deepmimic_character}
+CHARACTERS = {"synthetic": lambda *_: synthetic_character(), "deepmimic": lambda mp, _: deepmimic_character(mp),
+              "deepmimic_synthetic": lambda _, tmp: synthetic_deepmimic(tmp)[0]}
 
 
 @pytest.fixture(params=list(CHARACTERS))
-def character(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Character:
-    """Each test character in turn."""
-    return CHARACTERS[request.param](monkeypatch)
+def character(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch, tmp_path) -> Character:
+    """Each test character in turn (the DeepMimic humanoid's hinges also on a bare clone)."""
+    return CHARACTERS[request.param](monkeypatch, tmp_path)
 
 
 def random_coordinates(m: mujoco.MjModel, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -170,10 +171,15 @@ def test_reference_pose_round_trip_synthetic():
     assert torch.allclose(s.vel[:, 0], k.vel[:, 0])  # the root's own velocity is passed through
 
 
-def test_reference_pose_round_trip_deepmimic(monkeypatch: pytest.MonkeyPatch):
-    """The DeepMimic humanoid put in its reference poses has its bodies at the reference positions (hinges included)."""
-    ch = deepmimic_character(monkeypatch)
-    ref = build_reference(load_database("deepmimic:walk", progress=lambda _: None).clips, ch)
+@pytest.mark.parametrize("motion", ["synthetic", "walk"])
+def test_reference_pose_round_trip_deepmimic(motion: str, monkeypatch: pytest.MonkeyPatch, tmp_path):
+    """The DeepMimic humanoid put in its reference poses has its bodies at the reference positions (hinges
+    included): a synthetic motion, and the shared walk where it is."""
+    if motion == "synthetic":
+        ch, ref = synthetic_deepmimic(tmp_path)
+    else:
+        ch = deepmimic_character(monkeypatch)
+        ref = build_reference(load_database("deepmimic:walk", progress=lambda _: None).clips, ch)
     kin = Kinematics(ch)
     k = ref.state.map(lambda t: t.double())
     qpos, qvel = kin.joint_coordinates(k[:, 0], ref.joint_rot.double(), ref.joint_vel.double())

@@ -6,11 +6,11 @@ import math
 
 import pytest
 import torch
-from conftest import deepmimic_walk, synthetic_clip, synthetic_skeleton
+from conftest import deepmimic_walk, synthetic_clip, synthetic_deepmimic, synthetic_skeleton
 
 from supertrack.character.character import Character
 from supertrack.character.from_skeleton import build_from_skeleton
-from supertrack.character.reference import build_reference, clip_on_character
+from supertrack.character.reference import build_reference, clip_on_character, joint_targets
 from supertrack.math.quat import quat_from_axis_angle, quat_identity, quat_mul
 from supertrack.mocap.skeleton import Clip, Skeleton, forward_kinematics
 
@@ -148,11 +148,12 @@ def test_frame_index_loops_cyclic_and_clamps_others(character: Character):
     row, shift = ref.frame_index(clip, t)
     assert row.tolist() == [12, 12 + 29, 12 + 3, 12 + 1, 5, 11]
     assert torch.allclose(shift[:, 1], torch.tensor([0.0, 0.0, -0.5, -1.0, 0.0, 0.0]))
-    kin, jrot, _ = ref.lookup(clip, t)
+    at = ref.lookup(clip, t)
+    kin, jrot = at.kin, at.joint_rot
     assert torch.allclose(kin.pos[3], ref.state.pos[13] + torch.tensor([0.0, -1.0, 0.0]))  # two cycles on
     assert torch.equal(kin.rot[3], ref.state.rot[13]) and torch.equal(jrot[3], ref.joint_rot[13])
     # Looping is seamless: one frame past the last of a cycle is one step on from it.
-    end, _, _ = ref.lookup(torch.tensor([1, 1]), torch.tensor([29, 30]))
+    end = ref.lookup(torch.tensor([1, 1]), torch.tensor([29, 30])).kin
     step = end.pos[1, 0] - end.pos[0, 0]
     assert torch.allclose(step, torch.tensor([0.0, -1.0 / FPS, 0.0]), atol=1e-6)
 
@@ -163,9 +164,11 @@ def test_build_reference_needs_clips(character: Character):
         build_reference([], character)
 
 
-def test_hinge_joints_turn_about_their_axis(monkeypatch: pytest.MonkeyPatch):
-    """On the DeepMimic humanoid, hinge joint rotations and velocities lie along the hinge axis."""
-    ch, ref = deepmimic_walk(monkeypatch)
+@pytest.mark.parametrize("motion", ["synthetic", "walk"])
+def test_hinge_joints_turn_about_their_axis(motion: str, monkeypatch: pytest.MonkeyPatch, tmp_path):
+    """On the DeepMimic humanoid, hinge joint rotations and velocities lie along the hinge axis (a
+    synthetic motion, and the shared walk where it is)."""
+    ch, ref = synthetic_deepmimic(tmp_path) if motion == "synthetic" else deepmimic_walk(monkeypatch)
     hinge = ch.hinge_mask
     axes = ch.hinge_axes[1:][hinge]  # [H, 3]
     rot = ref.joint_rot[:, hinge]
@@ -174,7 +177,7 @@ def test_hinge_joints_turn_about_their_axis(monkeypatch: pytest.MonkeyPatch):
     vel = ref.joint_vel[:, hinge]
     assert torch.allclose(torch.linalg.cross(vel, axes.expand_as(vel), dim=-1), torch.zeros_like(vel), atol=1e-5)
     # Knees bend: the hinge angle is not always zero.
-    assert float(rot[..., 1:].norm(dim=-1).max()) > 0.3
+    assert float(rot[..., 1:].norm(dim=-1).max()) > 0.25
 
 
 def test_only_is_one_clip_of_the_reference_as_views(character: Character):
@@ -189,6 +192,15 @@ def test_only_is_one_clip_of_the_reference_as_views(character: Character):
     assert torch.equal(one.state.pos, ref.state.pos[start:start + n])
     assert torch.equal(one.joint_rot, ref.joint_rot[start:start + n])
     assert one.state.pos.data_ptr() == ref.state.pos[start].data_ptr()
-    s, jr, _ = one.lookup(torch.tensor([0]), torch.tensor([5]))
-    s_all, jr_all, _ = ref.lookup(torch.tensor([1]), torch.tensor([5]))
-    assert torch.equal(s.pos, s_all.pos) and torch.equal(jr, jr_all)
+    a, b = one.lookup(torch.tensor([0]), torch.tensor([5])), ref.lookup(torch.tensor([1]), torch.tensor([5]))
+    assert torch.equal(a.kin.pos, b.kin.pos) and torch.equal(a.joint_rot, b.joint_rot)
+
+
+@pytest.mark.parametrize("which", ["synthetic", "hinged"])
+def test_the_gyms_joint_targets_are_the_learners(which: str, character: Character, hinged_humanoid):
+    """The joint rotations and velocities the gym builds PD targets from (the reference's, computed once
+    in float64) are what the learner computes from the same kinematic states (``joint_targets`` on float32
+    windows), hinges included: one rule, computed in one place."""
+    ch, ref = (character, build_reference([synthetic_clip()], character)) if which == "synthetic" else hinged_humanoid
+    rot, vel = joint_targets(ch, ref.state)
+    assert torch.allclose(rot, ref.joint_rot, atol=1e-5) and torch.allclose(vel, ref.joint_vel, atol=1e-4)

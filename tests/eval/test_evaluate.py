@@ -12,7 +12,7 @@ from supertrack.character.reference import Reference
 from supertrack.eval.evaluate import EPISODE_FRAMES, EvalConfig, evaluate
 from supertrack.learn.features import fit_stats
 from supertrack.learn.networks import NetConfig, Policy
-from supertrack.sim.gym import GymConfig, zero_policy
+from supertrack.sim.step import GymConfig, zero_policy
 from supertrack.state import BodyState
 
 

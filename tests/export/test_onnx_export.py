@@ -21,22 +21,17 @@ from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import Reference
 from supertrack.eval.run import Run
 from supertrack.export.eval_onnx import OnnxOffsets
-from supertrack.export.onnx_export import (
-    INPUTS,
-    ExportedPolicy,
-    example_inputs,
-    export_run,
-    reference_targets,
-    write_policy,
-)
-from supertrack.export.runtime import OnnxPolicy
+from supertrack.export.graph import ExportedPolicy, example_inputs, reference_targets
+from supertrack.export.onnx_export import export_run, write_policy
+from supertrack.export.runtime import INPUTS, OnnxPolicy
 from supertrack.learn.config import preset
 from supertrack.learn.features import Normalizer, fit_stats
 from supertrack.learn.networks import NetConfig, Policy
 from supertrack.learn.trainer import build_models
 from supertrack.math.quat import quat_from_axis_angle, quat_normalize
 from supertrack.math.targets import ALPHA, mask_hinges, pd_targets
-from supertrack.sim.gym import GymConfig, GymShard
+from supertrack.sim.shard import GymShard
+from supertrack.sim.step import GymConfig
 from supertrack.state import BodyState
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -150,12 +145,12 @@ def test_parity_on_recorded_gym_states(character: Character, reference: Referenc
     sims, kins, rots, vels = [], [], [], []
     with torch.no_grad():
         for _ in range(40):
-            kin_next, k_rot, k_vel = shard.kinematic(1)
+            nxt = shard.kinematic(1)
             sims.append(shard.sim.map(torch.clone))
-            kins.append(kin_next)
-            offsets = mask_hinges(pol(shard.sim, kin_next), character.hinge_axes[1:], character.hinge_mask)
-            rots.append(pd_targets(offsets, k_rot, ALPHA))
-            vels.append(k_vel)
+            kins.append(nxt.kin)
+            offsets = mask_hinges(pol(shard.sim, nxt.kin), character.hinge_axes[1:], character.hinge_mask)
+            rots.append(pd_targets(offsets, nxt.joint_rot, ALPHA))
+            vels.append(nxt.joint_vel)
             shard.step(pol)
     sim, kin = BodyState.cat(sims), BodyState.cat(kins)
     rot, vel = ort_targets(path, sim, kin)
@@ -258,18 +253,21 @@ def random_q(character: Character, n: int, seed: int) -> tuple[torch.Tensor, tor
     return qpos, qvel
 
 
-@pytest.fixture(params=["synthetic", "deepmimic"])
+@pytest.fixture(params=["synthetic", "deepmimic_synthetic", "deepmimic_walk"])
 def any_character(request, character: Character, reference: Reference,
                   monkeypatch: pytest.MonkeyPatch) -> tuple[Character, Reference]:
-    """The synthetic character (ball joints) and, where the shared data is, the DeepMimic humanoid (hinges)."""
+    """The synthetic character (ball joints), the DeepMimic humanoid (hinges) on a synthetic motion,
+    and, where the shared data is, on its walk."""
     if request.param == "synthetic":
         return character, reference
+    if request.param == "deepmimic_synthetic":
+        return request.getfixturevalue("hinged_humanoid")
     return deepmimic_walk(monkeypatch)
 
 
 def sidecar_of(char: Character) -> dict:
     """The sidecar fields the example reads, as `supertrack export` writes them."""
-    from supertrack.export.onnx_export import sidecar
+    from supertrack.export.sidecar import sidecar
 
     pol = Policy(char.num_bodies, char.num_joints, NetConfig(1, 8), Normalizer.empty(16 * char.num_bodies + 3),
                  char.hinge_axes[1:], char.hinge_mask)
@@ -327,7 +325,7 @@ def test_example_resets_like_the_gym(exported: Path, character: Character, refer
         got = torch.from_numpy(helper.read_state(data)).float()
         assert float((got - shard.sim[i].flat()).abs().max()) < 1e-6
         kin = ex.kinematic_state(ref, np.array([0]), np.array([f + 1]))[0]
-        want = reference.lookup(torch.tensor([0]), torch.tensor([f + 1]))[0][0].flat()
+        want = reference.lookup(torch.tensor([0]), torch.tensor([f + 1])).kin[0].flat()
         np.testing.assert_allclose(kin, want.numpy(), atol=1e-6)
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from supertrack.learn.buffer import Buffer
-from supertrack.sim.gym import Episode
+from supertrack.sim.shard import Episode
 from supertrack.state import BodyState, FrameLayout
 
 B, J = 3, 2  # bodies, joints

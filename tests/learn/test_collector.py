@@ -13,7 +13,9 @@ from supertrack.character.reference import Reference
 from supertrack.learn.collector import Collector
 from supertrack.learn.features import fit_stats
 from supertrack.learn.networks import NetConfig, Policy
-from supertrack.sim.gym import Episode, Gym, GymConfig
+from supertrack.sim.gym import Gym
+from supertrack.sim.shard import Episode
+from supertrack.sim.step import GymConfig
 
 N = 8  # characters
 
@@ -64,7 +66,7 @@ def test_update_policy_copies_the_weights(gym: Gym, character: Character, refere
     updates do not reach until the next update_policy."""
     learner = make_policy(character, reference)
     col = Collector(gym, None, sigma=0.0)
-    sim, _, _ = reference.lookup(torch.zeros(3, dtype=torch.long), torch.tensor([0, 10, 20]))
+    sim = reference.lookup(torch.zeros(3, dtype=torch.long), torch.tensor([0, 10, 20])).kin
     assert not col.act(sim, sim).any()  # no policy yet: zero offsets
     col.update_policy(learner, 3)
     assert col.policy is not None and col.policy is not learner and col.policy_version == 3

@@ -11,7 +11,9 @@ from conftest import synthetic_clip
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference, build_reference
 from supertrack.math.targets import ALPHA, pd_targets
-from supertrack.sim.gym import START_POOL, Episode, Gym, GymConfig, zero_policy
+from supertrack.sim.gym import Gym
+from supertrack.sim.shard import Episode
+from supertrack.sim.step import START_POOL, GymConfig, zero_policy
 from supertrack.state import BodyState
 
 N = 8  # characters
@@ -308,10 +310,10 @@ def test_the_last_shard_steps_on_all_threads_with_the_same_results(character: Ch
     does."""
     import time
 
-    import supertrack.sim.gym as gym_module
+    import supertrack.sim.shard as shard_module
 
     pooled: list[int] = []
-    plain = gym_module.run_physics
+    plain = shard_module.run_physics
 
     def run_physics(pool, models, *args):
         if pool is not None:
@@ -320,7 +322,7 @@ def test_the_last_shard_steps_on_all_threads_with_the_same_results(character: Ch
             time.sleep(0.004)
         plain(pool, models, *args)
 
-    monkeypatch.setattr(gym_module, "run_physics", run_physics)
+    monkeypatch.setattr(shard_module, "run_physics", run_physics)
 
     def policy(sim: BodyState, kin_next: BodyState) -> torch.Tensor:
         return 0.2 * torch.sin(sim.pos[:, 1:, :1].expand(-1, -1, 3) * 5.0)
@@ -370,7 +372,8 @@ def test_compiled_steps_match_eager(character: Character, once_ref: Reference):
         # Placing a few characters, and more than one compiled block (START_POOL) at once.
         for n in (3, START_POOL + 5):
             clip, frame = torch.zeros(n, dtype=torch.long), torch.arange(n) % 100
-            for x, y in zip(eager.maths.place(clip, frame)[:2], compiled.maths.place(clip, frame)[:2], strict=True):
+            a, b = eager.maths.place(clip, frame), compiled.maths.place(clip, frame)
+            for x, y in ((a.qpos, b.qpos), (a.qvel, b.qvel)):
                 assert x.shape == y.shape == (n, x.shape[1]) and torch.allclose(x, y, atol=1e-6)
     finally:
         for g in gyms:
@@ -408,7 +411,7 @@ def test_shards_take_turns_outside_physics(character: Character, cyclic_ref: Ref
 def test_the_fall_rule_worked_by_hand():
     """has_fallen: head height off the reference's by more than 0.25 m, and only from frame 48; has_diverged:
     any non-finite coordinate."""
-    from supertrack.sim.gym import GymConfig, has_diverged, has_fallen
+    from supertrack.sim.step import GymConfig, has_diverged, has_fallen
 
     pos = torch.zeros(4, 3, 3)
     pos[:, 1, 2] = torch.tensor([1.50, 1.20, 1.20, 1.74])  # body 1 is the head

@@ -1,0 +1,364 @@
+"""One shard of the gym: characters tracking a reference in MuJoCo, stepped in the calling thread.
+
+Each character has its own ``MjModel`` copy (its joint springs' rest positions are its PD targets)
+and a shard steps all of them together by ``mujoco.rollout``: 4 physics steps at 240 Hz per 60 Hz
+control step, with no Python between physics steps. A control step (:meth:`GymShard.step`) asks
+the policy for offsets, writes the PD targets into the models (``qpos_spring``) and the target
+velocities into ``qfrc_applied`` (``kd * target_velocity``), steps the physics, reads the new
+state, records the frame (S_t, K_t, T_t) and hands finished episodes out, then restarts those
+characters at random reference frames. The tensor maths of all of it is in
+:mod:`supertrack.sim.step`; this module is MuJoCo's arrays, the recordings and the resets.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+from mujoco import rollout
+from torch import Tensor
+
+from supertrack.character.character import Character
+from supertrack.character.kinematics import Kinematics
+from supertrack.character.reference import KinematicFrame, Reference
+from supertrack.sim.step import START_POOL, Ends, GymConfig, Placement, Policy, StepMaths, Targets, zero_policy
+from supertrack.state import BodyState, FrameLayout
+
+
+@dataclass
+class Episode:
+    """One finished episode of one character, ``L`` frames packed as ``rows [L, width]``
+    (:class:`~supertrack.state.FrameLayout`); ``clip``: clip index; ``fell``: ended by a fall.
+
+    Views: ``sim``/``kin`` ``[L, B]``, ``target_rot [L, J, 4]``, ``target_vel [L, J, 3]`` (the last
+    frame's targets were never applied: they repeat the ones before).
+    """
+
+    rows: Tensor
+    layout: FrameLayout
+    clip: int
+    fell: bool
+
+    @staticmethod
+    def pack(sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor, clip: int, fell: bool) -> Episode:
+        layout = FrameLayout(sim.pos.shape[-2], target_rot.shape[-2])
+        return Episode(layout.pack(sim, kin, target_rot, target_vel), layout, clip, fell)
+
+    @property
+    def sim(self) -> BodyState:
+        return BodyState.from_flat(self.layout.split(self.rows)[0])
+
+    @property
+    def kin(self) -> BodyState:
+        return BodyState.from_flat(self.layout.split(self.rows)[1])
+
+    @property
+    def target_rot(self) -> Tensor:
+        return self.layout.split(self.rows)[2]
+
+    @property
+    def target_vel(self) -> Tensor:
+        return self.layout.split(self.rows)[3]
+
+    @property
+    def length(self) -> int:
+        return int(self.rows.shape[0])
+
+
+@dataclass
+class ShardClock:
+    """Where a shard's time went in ``Gym.step``, summed over its steps (seconds): in MuJoCo
+    (``physics``), waiting for its turn (``waiting``), and everything else, its Python (``python``,
+    ``on_episode`` included)."""
+
+    steps: int = 0
+    total: float = 0.0
+    physics: float = 0.0
+    waiting: float = 0.0
+
+    @property
+    def python(self) -> float:
+        return self.total - self.physics - self.waiting
+
+
+@dataclass
+class Tail:
+    """The end of a ``Gym.step``: once every other shard is done with its steps, the last one steps
+    its physics on a pool of all the gym's threads (MuJoCo hands out chunks of models as threads
+    free up), instead of leaving those threads idle while a core the machine slowed catches up."""
+
+    pool: rollout.Rollout
+    datas: list  # an MjData per pool thread
+    running: int = 0  # shards still in their steps
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+@dataclass
+class _Slots:
+    """Per-character episode recordings: ``rows [N, max_len, width]``, one packed frame a row
+    (:class:`~supertrack.state.FrameLayout`), and ``length [N]`` frames recorded so far."""
+
+    rows: Tensor
+    layout: FrameLayout
+    length: Tensor
+
+
+def _geom_lowest(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> float:
+    """Lowest z of the given geoms (spheres, capsules, boxes) in the current pose."""
+    z = data.geom_xpos[geoms, 2]
+    rz = data.geom_xmat[geoms].reshape(-1, 3, 3)[:, 2, :]  # world z row of each geom frame
+    size = model.geom_size[geoms]
+    gtype = model.geom_type[geoms]
+    low = np.where(gtype == mujoco.mjtGeom.mjGEOM_SPHERE, z - size[:, 0], 0.0)
+    capsule = z - np.abs(rz[:, 2]) * size[:, 1] - size[:, 0]
+    low = np.where(gtype == mujoco.mjtGeom.mjGEOM_CAPSULE, capsule, low)
+    low = np.where(gtype == mujoco.mjtGeom.mjGEOM_BOX, z - (np.abs(rz) * size).sum(1), low)
+    return float(low.min())
+
+
+class GymShard:
+    """Characters tracking a :class:`Reference`, stepped in the calling thread; see the module
+    docstring. :class:`Gym` runs one shard per thread."""
+
+    def __init__(self, character: Character, reference: Reference, config: GymConfig, characters: int,
+                 seed: int, lift: Tensor | None = None, kinematics: Kinematics | None = None,
+                 maths: StepMaths | None = None):
+        self.character = character
+        self.ref = reference
+        self.cfg = config
+        n = characters
+        base = mujoco.MjModel.from_xml_string(character.mjcf)
+        if abs(base.opt.timestep * self.cfg.substeps * reference.fps - 1.0) > 1e-6:
+            raise ValueError("physics step x substeps must equal the reference frame time")
+        self.model = base
+        self.models = [copy.copy(base) for _ in range(n)]
+        self._springs = [m.qpos_spring[7:] for m in self.models]  # views into each model's memory
+        self.data = mujoco.MjData(base)
+        self.kin = kinematics or Kinematics(character)
+        self.lift = reference_lift(base, self.kin, reference) if lift is None else lift
+        self.maths = maths or StepMaths(self.kin, reference, self.lift, config)
+        self.layout = self.kin.layout
+        self.nstate = mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self.ncontrol = base.nv
+        self.state = np.zeros((n, self.nstate))
+        self._out = np.zeros((n, self.cfg.substeps, self.nstate))
+        self._sensor = np.zeros((n, self.cfg.substeps, 0))
+        self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
+        self._kd_dof = np.asarray(base.dof_damping, dtype=np.float64).copy()  # kd per dof
+        self.gen = torch.Generator().manual_seed(seed)
+        self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2 + ((),), 0  # see _take_starts
+        self.clip = torch.zeros(n, dtype=torch.long)
+        self.t = torch.zeros(n, dtype=torch.long)
+        self.done = self.fell = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
+        self.sim: BodyState | None = None
+        self._kin_now: BodyState | None = None  # the reference at each character's current frame
+        self._next: KinematicFrame | None = None  # and at the next
+        cap = (self.cfg.max_frames or 512) + 1
+        layout = self.maths.frame_layout
+        self.slots = _Slots(torch.zeros(n, cap, layout.width), layout, torch.zeros(n, dtype=torch.long))
+        self._rows = torch.arange(n)
+        self._ends = Ends.none(n)  # of the last step
+        self.turns: threading.Lock | None = None  # shared by a gym's shards: see exclusive()
+        self._holding = False
+        self.clock = ShardClock()  # filled by Gym.step
+        self.last_physics = (0.0, 0.0)  # seconds of the last physics call: in MuJoCo, waiting for the turn
+        self.tail: Tail | None = None  # set by Gym: see Tail
+        self.reset(torch.arange(n))
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _take_starts(self, count: int) -> tuple[Tensor, Tensor, Placement]:
+        """The next ``count`` random starts: ``clip [count]``, ``frame [count]`` (clips drawn by
+        weight, frames uniform) and their placements (as :meth:`StepMaths.place` returns them).
+
+        Starts are drawn ``START_POOL`` at a time and placed in one batch (a step resets only a few
+        characters), then handed out in order.
+        """
+        if self._pool_at + count > self._pool[0].numel():
+            ref, m = self.ref, max(START_POOL, count)
+            clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
+            last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
+            frame = (torch.rand(m, generator=self.gen) * last).long()
+            self._pool, self._pool_at = (clip, frame, self.maths.place(clip, frame)), 0
+        rows, self._pool_at = slice(self._pool_at, self._pool_at + count), self._pool_at + count
+        clip, frame, placed = self._pool
+        return clip[rows], frame[rows], placed[rows]
+
+    def reset(self, idx: Tensor) -> None:
+        """Put characters ``idx`` at random reference starts, lifted clear of the floor."""
+        if idx.numel():
+            self._put(idx, *self._take_starts(idx.numel()))
+
+    def place(self, idx: Tensor, clip: Tensor, frame: Tensor) -> None:
+        """Put characters ``idx`` in the reference pose of ``(clip, frame)``, lifted clear of the floor."""
+        self._put(idx, clip, frame, self.maths.place(clip, frame))
+
+    def _put(self, idx: Tensor, clip: Tensor, frame: Tensor, placed: Placement) -> None:
+        ids = idx.numpy()
+        self.state[ids, 0] = 0.0
+        self.state[ids, 1 : 1 + self.layout.nq] = placed.qpos.numpy()
+        self.state[ids, 1 + self.layout.nq : 1 + self.layout.nq + self.layout.nv] = placed.qvel.numpy()
+        self.clip[idx] = clip
+        self.t[idx] = frame
+        self.slots.length[idx] = 0
+        if self.sim is None:  # every character, at construction (copies: the rows may be the pool's)
+            self.sim, self._kin_now = placed.sim.map(torch.clone), placed.kin.map(torch.clone)
+            self._next = placed.next.map(torch.clone)
+            return
+        for name in ("pos", "vel", "rot", "ang"):
+            getattr(self.sim, name)[idx] = getattr(placed.sim, name)
+            getattr(self._kin_now, name)[idx] = getattr(placed.kin, name)
+        self._next[idx] = placed.next
+
+    def coordinates(self) -> tuple[Tensor, Tensor]:
+        """Views of every character's ``qpos [N, nq]`` and ``qvel [N, nv]`` in the state array."""
+        nq, nv = self.layout.nq, self.layout.nv
+        return torch.from_numpy(self.state[:, 1 : 1 + nq]), torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
+
+    @property
+    def kin_next(self) -> BodyState:
+        """The reference one frame after each character's current frame, ``K_next [N, B]``."""
+        return self._next.kin
+
+    # -- stepping ----------------------------------------------------------------------------
+    def kinematic(self, offset: int = 0) -> KinematicFrame:
+        """Reference at each character's time plus ``offset`` frames (``K [N, B]``, joint rotations and velocities)."""
+        return self.ref.lookup(self.clip, self.t + offset)
+
+    @torch.no_grad()
+    def step(self, policy: Policy = zero_policy,
+             after_physics: Callable[[BodyState, BodyState], None] | None = None) -> list[Episode]:
+        """One control step for every character; returns the episodes that finished.
+
+        ``after_physics(S_{t+1}, K_{t+1})``, if given, sees the new states before finished
+        characters are reset (a reward, say); ``done``/``fell``/``timed_out`` then say who ended.
+        """
+        kin_next = self._next.kin
+        self._record(self.control(policy).row)
+        self.advance()
+        self._kin_now = kin_next
+        if after_physics is not None:
+            after_physics(self.sim, kin_next)
+        return self._finish(kin_next)
+
+    def control(self, policy: Policy) -> Targets:
+        """Ask ``policy`` for offsets and set the PD targets they give (and the target velocities);
+        the targets hold the frame's record row too. ``K_next`` is :attr:`kin_next`."""
+        targets = self.maths.targets(policy(self.sim, self._next.kin), self._next, self.sim, self._kin_now)
+        self._set_springs(targets.springs, targets.dof_vel)
+        return targets
+
+    def advance(self) -> BodyState:
+        """Step the physics through one control step and read the new state ``S [N, B]`` (and the
+        reference one frame on, for the next control step)."""
+        self.physics()
+        self.t += 1
+        head_z = self._next.kin.pos[:, self.character.head, 2]  # the reference this step tracked
+        out = self.maths.advance(*self.coordinates(), self.clip, self.t, head_z, self.slots.length)
+        self.sim, self._next, self._ends = out.sim, out.next, out.ends
+        return self.sim
+
+    def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
+        """Set given PD targets: ``target_rot [N, J, 4]`` (each joint in its parent body's frame),
+        ``target_vel [N, J, 3]`` (child frame)."""
+        springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
+        self._set_springs(springs, dof_vel)
+
+    def _set_springs(self, springs: Tensor, dof_vel: Tensor) -> None:
+        """``springs [N, nq - 7]`` into each model's ``qpos_spring``; ``kd * dof_vel`` as forces."""
+        for view, row in zip(self._springs, springs.numpy(), strict=True):
+            view[:] = row
+        self._control[:, :, 6:] = (dof_vel.numpy() * self._kd_dof[6:])[:, None, :]
+
+    @contextlib.contextmanager
+    def exclusive(self):
+        """Inside, this shard's Python runs only while no other shard of the gym runs Python: it
+        takes turns (``self.turns``) and gives its turn away only while MuJoCo steps. One clean
+        hand-over a step instead of the GIL passing back and forth at every torch call."""
+        if self.turns is None:
+            yield
+            return
+        with self.turns:
+            self._holding = True
+            try:
+                yield
+            finally:
+                self._holding = False
+
+    def physics(self) -> None:
+        """``substeps`` physics steps of every character, in MuJoCo's thread pool."""
+        if self._holding:
+            self.turns.release()
+        t0 = time.perf_counter()
+        try:
+            tail = self.tail
+            if tail is not None and tail.running == 1:  # the other shards are done: all threads for this one
+                run_physics(tail.pool, self.models, tail.datas, self.state, self._control, self._out, self._sensor,
+                            len(tail.datas))
+            else:
+                run_physics(None, self.models, [self.data], self.state, self._control, self._out, self._sensor, 1)
+        finally:
+            t1 = time.perf_counter()
+            if self._holding:
+                self.turns.acquire()
+            self.last_physics = (t1 - t0, time.perf_counter() - t1)  # in MuJoCo, then waiting for the turn
+        self.state[:] = self._out[:, -1]
+
+    def _record(self, row: Tensor) -> None:
+        """Append each character's packed frame ``row [N, D]`` to its episode."""
+        s = self.slots
+        s.rows[self._rows, s.length] = row
+        s.length += 1
+
+    def _finish(self, kin: BodyState) -> list[Episode]:
+        """End episodes that are over, hand them out, and reset those characters."""
+        ends = self._ends
+        done, fell = ends.done, ends.fallen
+        self.done, self.fell, self.timed_out = done, ends.failed, ends.timed_out  # self.fell: fell or diverged
+        idx = torch.nonzero(done).flatten()
+        if idx.numel() == 0:
+            return []
+        s = self.slots
+        n = s.length[idx]
+        # Close each episode with its final state (its targets, never applied, repeat the last ones).
+        _, _, last_rot, last_vel = s.layout.split(s.rows[idx, n - 1])
+        s.rows[idx, n] = s.layout.pack(self.sim[idx], kin[idx], last_rot, last_vel)
+        episodes = [Episode(s.rows[i, : k + 1].clone(), s.layout, c, f)
+                    for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(),
+                                          strict=True)]
+        self.reset(idx)
+        return episodes
+
+
+def reference_lift(model: mujoco.MjModel, kin: Kinematics, ref: Reference) -> Tensor:
+    """``[F]`` height to add to each reference frame so that no geom is below the floor."""
+    data = mujoco.MjData(model)
+    geoms = np.nonzero(model.geom_bodyid > 0)[0]
+    qpos, _ = kin.joint_coordinates(ref.state[:, 0], ref.joint_rot.double(), ref.joint_vel.double())
+    lift = np.zeros(ref.num_frames)
+    for f in range(ref.num_frames):
+        data.qpos[:] = qpos[f].numpy()
+        mujoco.mj_kinematics(model, data)
+        lift[f] = max(0.0, -_geom_lowest(model, data, geoms))
+    return torch.tensor(lift, dtype=torch.float32)
+
+
+def run_physics(pool, models, datas, state, control, out, sensor, threads: int) -> None:
+    """Step each model from its row of ``state [N, nstate]`` for ``out.shape[1]`` physics steps
+    with ``control [N, steps, nv]`` as ``qfrc_applied``; results into ``out [N, steps, nstate]``."""
+    spec = mujoco.mjtState.mjSTATE_QFRC_APPLIED.value
+    nstep = out.shape[1]
+    if pool is not None:
+        pool.rollout(models, datas, state, control, control_spec=spec, skip_checks=True, nstep=nstep,
+                     state=out, sensordata=sensor, chunk_size=max(1, len(models) // (4 * threads)))
+    else:
+        rollout.rollout(models, datas[0], state, control, control_spec=spec, skip_checks=True,
+                        nstep=nstep, state=out, sensordata=sensor)
+
+

@@ -1,0 +1,199 @@
+"""The maths of one control step of the gym, top to bottom: PD targets, the state after physics and
+who ended, and where a restarting character is put. Pure tensor functions (no MuJoCo), optionally
+compiled; :class:`~supertrack.sim.shard.GymShard` calls them around MuJoCo's physics.
+
+Per control step (METHOD.md §4):
+
+1. :meth:`StepMaths.targets`: the policy's offsets plus the reference one frame on give the PD
+   targets T_t (hinges masked to their axis), in joint coordinates for MuJoCo's springs, and the
+   frame's record row (S_t, K_t, T_t);
+2. MuJoCo steps the physics (``substeps`` at 240 Hz);
+3. :meth:`StepMaths.advance`: the new state S_{t+1} from ``qpos``/``qvel``, the reference at
+   ``t + 1`` for the next step, and the episode ends (:func:`has_fallen`, :func:`has_diverged`, the
+   clip's end, the length cap);
+4. :meth:`StepMaths.place`: for the characters that restart, a reference pose lifted clear of the
+   floor, as MuJoCo state and as body states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from supertrack.character.kinematics import Kinematics
+from supertrack.character.reference import KinematicFrame, Reference
+from supertrack.math.targets import ALPHA, masked_pd_targets
+from supertrack.state import BodyState, FrameLayout
+
+START_POOL = 1024  # random starts a shard draws and places at a time
+
+Policy = Callable[[BodyState, BodyState], Tensor]
+"""``policy(S [N, B], K_next [N, B]) -> offsets [N, J, 3]``."""
+
+
+def zero_policy(sim: BodyState, kin_next: BodyState) -> Tensor:
+    """Offsets of zero: plain PD towards the mocap, the floor every learned policy must beat."""
+    n, b = sim.pos.shape[:2]
+    return torch.zeros(n, b - 1, 3)
+
+
+@dataclass
+class GymConfig:
+    """Settings of the gym (METHOD.md §4)."""
+
+    characters: int = 256  # characters simulated in parallel
+    threads: int = 2  # shards of characters, each stepped by its own thread
+    substeps: int = 4  # physics steps (240 Hz) per control step (60 Hz)
+    max_frames: int = 512  # an episode ends at this length (0: no cap, as in evaluation)
+    min_frames: int = 48  # falls are not checked before this many frames
+    fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
+    alpha: float = ALPHA  # rad, offset scale
+    target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
+    compile: bool = False  # torch.compile the per-step state reading (faster steps, ~1 min to start)
+    seed: int = 0
+
+
+def has_fallen(sim_pos: Tensor, ref_head_z: Tensor, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
+    """The fall rule, written once for the gym and the evaluation (METHOD.md §5): the head's height
+    off the tracked reference's by more than ``cfg.fall_height`` m, once the episode is
+    ``cfg.min_frames`` frames long. ``sim_pos [N, B, 3]``, ``ref_head_z [N]``, ``length [N]`` -> ``[N]``."""
+    return ((sim_pos[:, head, 2] - ref_head_z).abs() > cfg.fall_height) & (length >= cfg.min_frames)
+
+
+def has_diverged(sim_pos: Tensor) -> Tensor:
+    """Characters whose simulated state holds a non-finite number. ``[N, B, 3] -> [N]``."""
+    return ~torch.isfinite(sim_pos).all(-1).all(-1)
+
+
+@dataclass
+class Targets:
+    """What :meth:`StepMaths.targets` gives: the PD targets ``rot [N, J, 4]`` (each joint in its
+    parent's frame) and ``vel [N, J, 3]`` (child frame), MuJoCo's ``springs [N, nq - 7]`` and
+    ``dof_vel [N, nv - 6]`` for them, and the frame's packed record ``row [N, width]``."""
+
+    rot: Tensor
+    vel: Tensor
+    springs: Tensor
+    dof_vel: Tensor
+    row: Tensor
+
+
+@dataclass
+class Ends:
+    """Who ended at a step, each ``[N]`` bool: ``done`` (any end), ``fallen`` (the fall rule),
+    ``failed`` (fallen or diverged), ``timed_out`` (the clip's end or the length cap, not failed)."""
+
+    done: Tensor
+    fallen: Tensor
+    failed: Tensor
+    timed_out: Tensor
+
+    @staticmethod
+    def none(n: int) -> Ends:
+        no = torch.zeros(n, dtype=torch.bool)
+        return Ends(no, no, no, no)
+
+
+@dataclass
+class Advanced:
+    """What :meth:`StepMaths.advance` gives: the state after physics ``sim [N, B]``, the reference at
+    ``t + 1`` (what the next control step tracks) and who ended."""
+
+    sim: BodyState
+    next: KinematicFrame
+    ends: Ends
+
+
+@dataclass
+class Placement:
+    """What :meth:`StepMaths.place` gives for restarting characters: MuJoCo's ``qpos [N, nq]``,
+    ``qvel [N, nv]`` of a reference pose lifted clear of the floor, the same as body states ``sim``,
+    the reference there (``kin``) and one frame on (``next``)."""
+
+    qpos: Tensor
+    qvel: Tensor
+    sim: BodyState
+    kin: BodyState
+    next: KinematicFrame
+
+    def __getitem__(self, rows) -> Placement:
+        """Rows ``rows`` (views) of every tensor."""
+        return Placement(self.qpos[rows], self.qvel[rows], self.sim[rows], self.kin[rows], self.next[rows])
+
+    @staticmethod
+    def cat(parts: list[Placement]) -> Placement:
+        return Placement(torch.cat([p.qpos for p in parts]), torch.cat([p.qvel for p in parts]),
+                         BodyState.cat([p.sim for p in parts]), BodyState.cat([p.kin for p in parts]),
+                         KinematicFrame.cat([p.next for p in parts]))
+
+
+class StepMaths:
+    """The per-step tensor maths of a shard, optionally compiled (shared by all shards of a gym):
+    :meth:`targets`, :meth:`advance` and :meth:`place`, in the order a step uses them.
+
+    All three run without autograd (the gym never needs gradients), so that they are compiled once,
+    whether called from a step or from set-up code. Compiled, ``place`` runs in blocks of
+    ``START_POOL`` characters (padded): one fixed-shape call places a shard's whole pool of starts.
+    """
+
+    def __init__(self, kin: Kinematics, ref: Reference, lift: Tensor, cfg: GymConfig):
+        self.kin = kin
+        self.ref = ref
+        self.lift = lift  # [F] height that lifts each reference frame clear of the floor
+        self.cfg = cfg
+        self.frame_layout = FrameLayout(kin.character.num_bodies, kin.character.num_joints)
+        self.compiled = compile = cfg.compile
+        wrap = (lambda f: torch.no_grad()(torch.compile(f, dynamic=False))) if compile else torch.no_grad()
+        self.targets = wrap(self._targets)
+        self.advance = wrap(self._advance)
+        self._place_fn = wrap(self._place)
+
+    def _targets(self, offsets: Tensor, nxt: KinematicFrame, sim: BodyState, kin: BodyState) -> Targets:
+        """``targets(offsets [N, J, 3], K_next, S, K) -> Targets``: the PD targets of ``offsets`` on
+        the reference one frame on, and the record row of ``(S, K, T)``."""
+        c = self.kin.character
+        target_rot = masked_pd_targets(offsets.float(), nxt.joint_rot, c.hinge_axes[1:], c.hinge_mask, self.cfg.alpha)
+        target_vel = nxt.joint_vel if self.cfg.target_velocity else torch.zeros_like(nxt.joint_vel)
+        springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
+        row = self.frame_layout.pack(sim, kin, target_rot, target_vel)
+        return Targets(target_rot, target_vel, springs, dof_vel, row)
+
+    def _read(self, qpos: Tensor, qvel: Tensor) -> BodyState:
+        return self.kin.body_states(qpos, qvel).map(lambda t: t.float())
+
+    def _advance(self, qpos: Tensor, qvel: Tensor, clip: Tensor, t: Tensor, head_z: Tensor,
+                 length: Tensor) -> Advanced:
+        """``advance(qpos, qvel, clip [N], t [N], head_z [N], length [N]) -> Advanced``: the state
+        after physics at reference time ``t``, given the tracked reference's head height and the
+        episodes' lengths."""
+        cfg, ref = self.cfg, self.ref
+        sim = self._read(qpos, qvel)
+        fallen = has_fallen(sim.pos, head_z, self.kin.character.head, length, cfg)
+        clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
+        capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fallen)
+        failed = fallen | has_diverged(sim.pos)
+        timed_out = (clip_end | capped) & ~failed
+        return Advanced(sim, ref.lookup(clip, t + 1), Ends(failed | timed_out, fallen, failed, timed_out))
+
+    def _place(self, clip: Tensor, frame: Tensor) -> Placement:
+        here = self.ref.lookup(clip, frame)
+        row, _ = self.ref.frame_index(clip, frame)
+        root = here.kin[:, 0].map(torch.Tensor.double)
+        root.pos[:, 2] += self.lift[row].double()
+        qpos, qvel = self.kin.joint_coordinates(root, here.joint_rot.double(), here.joint_vel.double())
+        return Placement(qpos, qvel, self._read(qpos, qvel), here.kin, self.ref.lookup(clip, frame + 1))
+
+    def place(self, clip: Tensor, frame: Tensor) -> Placement:
+        """``place(clip [N], frame [N]) -> Placement``: the reference pose of each ``(clip, frame)``."""
+        if not self.compiled:
+            return self._place(clip, frame)
+        n, k = clip.numel(), START_POOL
+        parts = []
+        for a in range(0, n, k):
+            rows = torch.arange(a, min(a + k, n))
+            pad = torch.cat((rows, rows[:1].expand(k - rows.numel())))  # fixed shape: repeat the first row
+            parts.append(self._place_fn(clip[pad], frame[pad])[: rows.numel()])
+        return parts[0] if len(parts) == 1 else Placement.cat(parts)
