@@ -10,7 +10,7 @@ from pathlib import Path
 import yaml
 
 from supertrack.learn.networks import NetConfig
-from supertrack.sim.gym import GymConfig
+from supertrack.sim.step import GymConfig
 
 
 @dataclass
@@ -90,15 +90,17 @@ def preset(name: str) -> TrainConfig:
         # keep an iteration under 0.3 s, so 15 minutes give ~3,000. Muon on the hidden matrices of
         # both networks and Adam (0.9, 0.95) on the rest, instead of RAdam, whose rectification
         # damps the first ~2,000 steps (with Muon the walk balances ~2.5 minutes sooner than with
-        # Adam alone, 3 seeds each); a buffer that turns over every ~120 iterations at 256 samples
-        # an iteration (the paper's 150,000 frames would hold ~590 iterations of data). README:
-        # "Presets" has the figures.
+        # Adam alone, 3 seeds each); the world model's learning rate 3x the paper's (the policy
+        # learns through it, and its evaluation leaves plain PD's level only once the world model's
+        # error has fallen: ~1,000 iterations at 1e-3, ~400 at 3e-3); a buffer that turns over every
+        # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
+        # iterations of data). README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
             gym=GymConfig(characters=64, threads=1, compile=True),
             gym_inline=True,
             learner_threads=2,
-            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=1e-3, optimizer="muon",
+            world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=3e-3, optimizer="muon",
                                          beta2=0.95),
             policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4, optimizer="muon", beta2=0.95),
             buffer_frames=30_000,

@@ -21,6 +21,7 @@ def test_presets_carry_their_names_and_sizes():
     assert (paper.world_model.lr, paper.policy.lr) == (1e-3, 1e-4)
     assert paper.gym.characters == 256 and paper.policy.sigma == 0.1
     assert cpu.world_model.window == 8 and cpu.policy.window == 32
+    assert (cpu.world_model.lr, cpu.policy.lr) == (3e-3, 3e-4)  # README "Presets": 3x the paper's each
 
 
 def test_unknown_preset_is_a_value_error():
