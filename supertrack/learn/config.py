@@ -92,7 +92,7 @@ def preset(name: str) -> TrainConfig:
         # damps the first ~2,000 steps (with Muon the walk balances ~2.5 minutes sooner than with
         # Adam alone, 3 seeds each); the world model's learning rate 3x the paper's (the policy
         # learns through it, and its evaluation leaves plain PD's level only once the world model's
-        # error has fallen: ~1,000 iterations at 1e-3, ~400 at 3e-3); a buffer that turns over every
+        # error has fallen: ~850 iterations at 1e-3, ~350 at 3e-3, on walk); a buffer that turns over every
         # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
         # iterations of data). README: "Presets" has the figures.
         return TrainConfig(
