@@ -26,12 +26,12 @@ def tracking_terms(sim: BodyState, kin: BodyState) -> dict[str, Tensor]:
     """The six local terms of one frame, one value per character: ``[N, B] -> {term: [N]}``."""
     p, k = local(sim), local(kin)
     return {
-        "lpos": (p.pos - k.pos).abs().mean((-1, -2)),
-        "lvel": (p.vel - k.vel).abs().mean((-1, -2)),
-        "lrot": (p.rot - k.rot).abs().mean((-1, -2)),
-        "lang": (p.ang - k.ang).abs().mean((-1, -2)),
+        "lpos": (p.pos_l - k.pos_l).abs().mean((-1, -2)),
+        "lvel": (p.vel_l - k.vel_l).abs().mean((-1, -2)),
+        "lrot": (p.rot_l - k.rot_l).abs().mean((-1, -2)),
+        "lang": (p.ang_l - k.ang_l).abs().mean((-1, -2)),
         "hei": (p.height - k.height).abs().mean(-1),
-        "up": (p.up - k.up).abs().mean(-1),
+        "up": (p.up_l - k.up_l).abs().mean(-1),
     }
 
 

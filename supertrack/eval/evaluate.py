@@ -137,7 +137,7 @@ def _accumulate(character: Character, sim: BodyState, kin: BodyState, ok: torch.
                 count) -> None:
     """Add this frame's tracking errors of the characters in ``ok``."""
     w = (sim.pos - kin.pos).norm(dim=-1).mean(-1)
-    lp_s, lp_k = local(sim).pos, local(kin).pos
+    lp_s, lp_k = local(sim).pos_l, local(kin).pos_l
     lo = (lp_s - lp_k).norm(dim=-1).mean(-1)
     rs, _ = joint_targets(character, sim)
     rk, _ = joint_targets(character, kin)

@@ -20,26 +20,26 @@ UP = (0.0, 0.0, 1.0)
 
 @dataclass
 class LocalFeatures:
-    """``Local(X)``: the state seen from the root body (eq. 1-7).
+    """``Local(X)``: the state seen from the root body (eq. 1-7); ``_l`` is the root's frame (a
+    :class:`~supertrack.state.BodyState` is the world's).
 
-    ``pos [..., B, 3]``, ``vel [..., B, 3]``: body positions and velocities in the root frame;
-    ``rot [..., B, 6]``: two-axis rotations in the root frame; ``ang [..., B, 3]``: angular
-    velocities in the root frame; ``height [..., B]``: height above the ground; ``up [..., 3]``:
-    the world up vector in the root frame.
+    ``pos_l [..., B, 3]``, ``vel_l [..., B, 3]``: body positions (from the root) and velocities;
+    ``rot_l [..., B, 6]``: two-axis rotations; ``ang_l [..., B, 3]``: angular velocities;
+    ``height [..., B]``: height above the ground (world z); ``up_l [..., 3]``: the world up vector.
     """
 
-    pos: Tensor
-    vel: Tensor
-    rot: Tensor
-    ang: Tensor
+    pos_l: Tensor
+    vel_l: Tensor
+    rot_l: Tensor
+    ang_l: Tensor
     height: Tensor
-    up: Tensor
+    up_l: Tensor
 
     def flat(self) -> Tensor:
         """``[..., 16 B + 3]`` network input."""
-        lead = self.pos.shape[:-2]
-        parts = (self.pos, self.vel, self.rot, self.ang, self.height[..., None])
-        return torch.cat([p.reshape(*lead, -1) for p in parts] + [self.up], dim=-1)
+        lead = self.pos_l.shape[:-2]
+        parts = (self.pos_l, self.vel_l, self.rot_l, self.ang_l, self.height[..., None])
+        return torch.cat([p.reshape(*lead, -1) for p in parts] + [self.up_l], dim=-1)
 
 
 def local(x: BodyState) -> LocalFeatures:
@@ -48,12 +48,12 @@ def local(x: BodyState) -> LocalFeatures:
     root_rot = x.rot[..., :1, :].expand_as(x.rot)  # [..., B, 4]
     up = torch.tensor(UP, dtype=x.pos.dtype, device=x.pos.device).expand_as(x.pos[..., 0, :])
     return LocalFeatures(
-        pos=quat_rotate_inv(root_rot, x.pos - root_pos),
-        vel=quat_rotate_inv(root_rot, x.vel),
-        rot=two_axis(quat_mul(quat_conj(root_rot), x.rot)),
-        ang=quat_rotate_inv(root_rot, x.ang),
+        pos_l=quat_rotate_inv(root_rot, x.pos - root_pos),
+        vel_l=quat_rotate_inv(root_rot, x.vel),
+        rot_l=two_axis(quat_mul(quat_conj(root_rot), x.rot)),
+        ang_l=quat_rotate_inv(root_rot, x.ang),
         height=x.pos[..., 2],
-        up=quat_rotate_inv(x.rot[..., 0, :], up),
+        up_l=quat_rotate_inv(x.rot[..., 0, :], up),
     )
 
 

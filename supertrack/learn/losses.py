@@ -80,12 +80,12 @@ def tracking_terms(pred: BodyState, kin: BodyState) -> dict[str, Tensor]:
     """The six local terms of Algorithm 2: ``Local(P)`` against ``Local(K)``, ``[N, W, B]`` each."""
     p, k = local(pred), local(kin)
     return {
-        "lpos": (p.pos - k.pos).abs().mean(),
-        "lvel": (p.vel - k.vel).abs().mean(),
-        "lrot": (p.rot - k.rot).abs().mean(),
-        "lang": (p.ang - k.ang).abs().mean(),
+        "lpos": (p.pos_l - k.pos_l).abs().mean(),
+        "lvel": (p.vel_l - k.vel_l).abs().mean(),
+        "lrot": (p.rot_l - k.rot_l).abs().mean(),
+        "lang": (p.ang_l - k.ang_l).abs().mean(),
         "hei": (p.height - k.height).abs().mean(),
-        "up": (p.up - k.up).abs().mean(),
+        "up": (p.up_l - k.up_l).abs().mean(),
     }
 
 
@@ -190,7 +190,7 @@ def soft_alive(pred: BodyState, kin: BodyState, height_m: float = 0.25, height_s
     ``height_m`` times ``sigmoid`` of the tilt error (``1 - cos`` between the two root frames' up
     vectors, 0.3 is about 45 degrees) against ``tilt``. ``[N, W, B] -> [N, W]``."""
     dh = (pred.pos[..., 0, 2] - kin.pos[..., 0, 2]).abs()
-    cos = (local(pred).up * local(kin).up).sum(-1)
+    cos = (local(pred).up_l * local(kin).up_l).sum(-1)
     return torch.sigmoid((height_m - dh) / height_soft) * torch.sigmoid((tilt - (1.0 - cos)) / tilt_soft)
 
 

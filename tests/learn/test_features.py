@@ -39,22 +39,22 @@ def test_local_features_of_a_hand_worked_state():
     """With the root yawed 90 degrees (R^-1 maps world x -> -y, y -> x), Local(X) matches the values worked by hand."""
     f = local(two_body_state())
     # Positions relative to the root, in the root frame: (0, 1, 0.2) world -> (1, 0, 0.2).
-    assert torch.allclose(f.pos, torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]), atol=1e-6)
+    assert torch.allclose(f.pos_l, torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]), atol=1e-6)
     # Velocities (0.5, 0, 0) -> (0, -0.5, 0) and (-2, 0, 0) -> (0, 2, 0).
-    assert torch.allclose(f.vel, torch.tensor([[0.0, -0.5, 0.0], [0.0, 2.0, 0.0]]), atol=1e-6)
+    assert torch.allclose(f.vel_l, torch.tensor([[0.0, -0.5, 0.0], [0.0, 2.0, 0.0]]), atol=1e-6)
     # Angular velocities (1, 0, 0) -> (0, -1, 0); about z unchanged.
-    assert torch.allclose(f.ang, torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, 3.0]]), atol=1e-6)
+    assert torch.allclose(f.ang_l, torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, 3.0]]), atol=1e-6)
     # The root in its own frame is the identity; body 1 is R_x(90): columns x = (1, 0, 0), y = (0, 0, 1).
-    assert torch.allclose(f.rot, torch.tensor([[1.0, 0, 0, 0, 1, 0], [1.0, 0, 0, 0, 0, 1]]), atol=1e-6)
+    assert torch.allclose(f.rot_l, torch.tensor([[1.0, 0, 0, 0, 1, 0], [1.0, 0, 0, 0, 0, 1]]), atol=1e-6)
     assert torch.allclose(f.height, torch.tensor([0.5, 0.7]))
     # A pure yaw leaves the up vector up.
-    assert torch.allclose(f.up, torch.tensor([0.0, 0.0, 1.0]), atol=1e-6)
+    assert torch.allclose(f.up_l, torch.tensor([0.0, 0.0, 1.0]), atol=1e-6)
 
 
 def test_up_vector_of_a_root_tilted_about_x():
     """A root rolled 90 degrees about x has its local +y pointing up, so the up vector in its frame is (0, 1, 0)."""
     x = BodyState(torch.zeros(1, 3), torch.zeros(1, 3), ROLL90[None], torch.zeros(1, 3))
-    assert torch.allclose(local(x).up, torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+    assert torch.allclose(local(x).up_l, torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
 
 
 def test_local_is_invariant_to_root_heading_and_horizontal_position():
@@ -64,7 +64,7 @@ def test_local_is_invariant_to_root_heading_and_horizontal_position():
     moved = BodyState(quat_rotate(turn, x.pos) + torch.tensor([3.0, -1.0, 0.0]), quat_rotate(turn, x.vel),
                       quat_mul(turn, x.rot), quat_rotate(turn, x.ang))
     a, b = local(x), local(moved)
-    for name in ("pos", "vel", "rot", "ang", "height", "up"):
+    for name in ("pos_l", "vel_l", "rot_l", "ang_l", "height", "up_l"):
         assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-5), name
 
 
@@ -72,8 +72,8 @@ def test_flat_layout_is_pos_vel_rot_ang_height_up():
     """flat() is [..., 16 B + 3]: pos (3B), vel (3B), rot (6B), ang (3B), height (B), up (3), in that order."""
     n, b = 5, 4
     f = LocalFeatures(
-        pos=torch.full((n, b, 3), 1.0), vel=torch.full((n, b, 3), 2.0), rot=torch.full((n, b, 6), 3.0),
-        ang=torch.full((n, b, 3), 4.0), height=torch.full((n, b), 5.0), up=torch.full((n, 3), 6.0),
+        pos_l=torch.full((n, b, 3), 1.0), vel_l=torch.full((n, b, 3), 2.0), rot_l=torch.full((n, b, 6), 3.0),
+        ang_l=torch.full((n, b, 3), 4.0), height=torch.full((n, b), 5.0), up_l=torch.full((n, 3), 6.0),
     )
     flat = f.flat()
     assert flat.shape == (n, 16 * b + 3)
