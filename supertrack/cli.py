@@ -390,17 +390,23 @@ def cmd_baseline_ppo(args: argparse.Namespace) -> None:
 
 
 def _data_tag(spec: str) -> str:
-    """A short part of a file or folder name for a data spec: its file or folder stem (``lafan1``,
+    """A short part of a file name for a data spec: its file or folder stem (``lafan1``,
     ``deepmimic_walk``), options and all."""
     base, _, options = spec.partition("#")
     stem = Path(base).stem if ("/" in base or "." in base) else base
     return re.sub(r"[^A-Za-z0-9_+.-]+", "_", stem + ("_" + options if options else "")).strip("_")[:60]
 
 
+def _slug(data: str) -> str:
+    """A data spec as a folder name, whole (``bench`` reuses the runs already in its folder, so two
+    specs must not share one: a file stem alone, as :func:`_data_tag` gives, could)."""
+    return data.replace(":", "_").replace("/", "_").replace(",", "+")
+
+
 def cmd_bench_compare(args: argparse.Namespace) -> None:
     from supertrack.bench.compare import compare
 
-    out = args.out or f"runs/compare_{_data_tag(args.data)}_{args.minutes:g}min"
+    out = args.out or f"runs/compare_{_slug(args.data)}_{args.minutes:g}min"
     print(f"bench compare: SuperTrack and PPO on {args.data}, {args.minutes:g} min each; folder {out}", flush=True)
     result = compare(args.data, args.minutes, args.seed, out, args.episodes, args.max_seconds,
                      progress=lambda m: print(m, flush=True))
@@ -414,7 +420,7 @@ def cmd_bench_compare(args: argparse.Namespace) -> None:
 def cmd_bench_learning(args: argparse.Namespace) -> None:
     from supertrack.bench.learning import bench_learning
 
-    out = args.out or f"runs/learning_{_data_tag(args.data)}_{args.minutes:g}min"
+    out = args.out or f"runs/learning_{_slug(args.data)}_{args.minutes:g}min"
     result = bench_learning(args.data, args.minutes, args.seeds, out, args.set, args.preset, args.snapshot_minutes,
                             args.episodes, args.max_seconds, args.first_seed, progress=lambda m: print(m, flush=True))
     for name, s in result["per_seed"].items():

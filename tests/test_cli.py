@@ -200,8 +200,8 @@ def test_resume_refuses_what_the_run_fixed_and_new_network_sizes(tmp_path: Path,
 
 
 def test_data_tags_name_files_and_folders_after_the_data():
-    """The short tag that plot files and default bench folders get: the spec's file or folder stem and
-    its options, in characters a file name may hold."""
+    """The short tag that plot files of other data get: the spec's file or folder stem and its options,
+    in characters a file name may hold."""
     from supertrack.cli import _data_tag
 
     assert _data_tag("deepmimic:walk") == "deepmimic_walk"

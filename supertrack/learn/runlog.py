@@ -104,10 +104,10 @@ def drive(loop: Loop, budget: Budget, log_every_s: float, checkpoint_every_s: fl
     """The loop both trainers share: ``prepare``, then while the budget lasts ``step``, a log row
     every ``log_every_s`` and a checkpoint every ``checkpoint_every_s``; on the way out (budget
     spent, Ctrl-C or an error) ``close``, a last log row and a checkpoint. Returns the last terms."""
-    last_log = last_ckpt = time.time()
     terms: dict = {}
     try:
         loop.prepare(budget)
+        last_log = last_ckpt = time.time()  # the cadences count from the first step
         while budget.running(loop.iteration):
             terms = loop.step()
             now = time.time()

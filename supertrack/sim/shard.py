@@ -4,8 +4,8 @@ Each character has its own ``MjModel`` copy (its joint springs' rest positions a
 and a shard steps all of them together by ``mujoco.rollout``: 4 physics steps at 240 Hz per 60 Hz
 control step, with no Python between physics steps. A control step (:meth:`GymShard.step`) asks
 the policy for offsets, writes the PD targets into the models (``qpos_spring``) and the target
-velocities into ``qfrc_applied`` (``kd * target_velocity``), steps the physics, reads the new
-state, records the frame (S_t, K_t, T_t) and hands finished episodes out, then restarts those
+velocities into ``qfrc_applied`` (``kd * target_velocity``), records the frame (S_t, K_t, T_t),
+steps the physics, reads the new state and hands finished episodes out, then restarts those
 characters at random reference frames. The tensor maths of all of it is in
 :mod:`supertrack.sim.step`; this module is MuJoCo's arrays, the recordings and the resets.
 """

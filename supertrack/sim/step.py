@@ -52,7 +52,7 @@ class GymConfig:
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
     alpha: float = ALPHA  # rad, offset scale
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
-    compile: bool = False  # torch.compile the per-step state reading (faster steps, ~1 min to start)
+    compile: bool = False  # torch.compile the step's maths (StepMaths: faster steps, ~1 min to start)
     seed: int = 0
 
 
