@@ -38,6 +38,22 @@ _END_SITES = {"head": (0, 0, 0.15), "l_toe": (0, -0.06, 0), "r_toe": (0, -0.06, 
               "l_wrist": (0.08, 0, 0), "r_wrist": (-0.08, 0, 0)}
 
 
+def chain_bvh_text(rows: list[list], frame_time: str, spine: float = 50.0, declared: int | None = None) -> str:
+    """A Y-up BVH of a 3-joint chain, Hips -> Spine -> Head (+ End Site), 170 units tall with the
+    default ``spine``: one frame line per entry of ``rows`` (9 values: root position and Z, Y, X
+    rotations, then the spine's Z, X, Y rotations). ``frame_time`` is written as given, ``declared``
+    (default ``len(rows)``) as the header's frame count."""
+    lines = [
+        "HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 90 0",
+        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation",
+        "  JOINT Spine", "  {", f"    OFFSET 0 {spine:g} 0", "    CHANNELS 3 Zrotation Xrotation Yrotation",
+        "    JOINT Head", "    {", "      OFFSET 0 60 0", "      End Site", "      {", "        OFFSET 0 60 0",
+        "      }", "    }", "  }", "}",
+        "MOTION", f"Frames: {len(rows) if declared is None else declared}", f"Frame Time: {frame_time}",
+    ]
+    return "\n".join(lines + [" ".join(str(v) for v in r) for r in rows]) + "\n"
+
+
 def synthetic_skeleton() -> Skeleton:
     names = [j[0] for j in _JOINTS]
     parents = [-1 if p is None else names.index(p) for _, p, _ in _JOINTS]

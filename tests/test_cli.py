@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import chain_bvh_text
 
 from supertrack.cli import main
 
@@ -16,18 +17,10 @@ def bvh_text(frames: int = 11, frame_time: float = 1.0 / 30.0, values: list[str]
 
     ``values`` replaces the last frame's values; ``declared`` is the frame count written in the header.
     """
-    lines = [
-        "HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 90 0",
-        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation",
-        "  JOINT Spine", "  {", "    OFFSET 0 50 0", "    CHANNELS 3 Zrotation Xrotation Yrotation",
-        "    JOINT Head", "    {", "      OFFSET 0 60 0", "      End Site", "      {", "        OFFSET 0 60 0",
-        "      }", "    }", "  }", "}",
-        "MOTION", f"Frames: {frames if declared is None else declared}", f"Frame Time: {frame_time!r}",
-    ]
     rows = [[f"{2.0 * i:g}", "90", "0", "0", "0", "0", f"{i:g}", "0", "0"] for i in range(frames)]
     if values is not None:
         rows[-1] = values
-    return "\n".join(lines + [" ".join(r) for r in rows]) + "\n"
+    return chain_bvh_text(rows, repr(frame_time), declared=declared)
 
 
 def expect_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:

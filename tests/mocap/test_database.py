@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SHARED_DATA
+from conftest import SHARED_DATA, chain_bvh_text
 
 from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_angle, quat_from_axis_angle
@@ -28,17 +28,9 @@ def quiet(_: str) -> None:
 def tiny_bvh(path: Path, spine_cm: float = 50.0, frames: int = 5) -> Path:
     """A Y-up BVH in cm at 30 Hz: Hips -> Spine -> Head (170 cm tall); the root walks 3 cm a frame
     along +Z and the spine turns 10 degrees a frame about Y."""
-    lines = [
-        "HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 90 0",
-        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation",
-        "  JOINT Spine", "  {", f"    OFFSET 0 {spine_cm:g} 0", "    CHANNELS 3 Zrotation Xrotation Yrotation",
-        "    JOINT Head", "    {", "      OFFSET 0 60 0", "      End Site", "      {", "        OFFSET 0 60 0",
-        "      }", "    }", "  }", "}",
-        "MOTION", f"Frames: {frames}", f"Frame Time: {1 / 30:.15f}",
-    ]
-    lines += [f"0 90 {3 * k} 0 0 0 0 0 {10 * k}" for k in range(frames)]
+    rows = [[0, 90, 3 * k, 0, 0, 0, 0, 0, 10 * k] for k in range(frames)]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(chain_bvh_text(rows, f"{1 / 30:.15f}", spine_cm))
     return path
 
 
