@@ -163,19 +163,11 @@ def _finish_training(trainer, args: argparse.Namespace, out) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from supertrack.learn.config import load_yaml, preset
+    from supertrack.learn.config import fresh, load_yaml
     from supertrack.learn.trainer import Trainer
 
-    def fresh():
-        cfg = preset(args.preset or "cpu")
-        data = args.data or DEFAULT_DATA
-        cfg.data = [data] if isinstance(data, str) else list(data)
-        cfg.seed = cfg.gym.seed = args.seed or 0
-        if args.characters:
-            cfg.gym.characters = args.characters
-        return cfg
-
-    out, cfg, char, ref = _prepare_run(args, load_yaml, fresh)
+    out, cfg, char, ref = _prepare_run(args, load_yaml, lambda: fresh(args.preset or "cpu", args.data or DEFAULT_DATA,
+                                                                      args.seed or 0, args.characters))
     print(f"train: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
           f"{cfg.gym.characters} characters; run folder {out}", flush=True)
     trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))

@@ -7,7 +7,12 @@ itself. Its snapshots, its last checkpoint and its ``best.pt`` (the networks whe
 curve peaked) are then evaluated deterministically, two at a time (each evaluation is one thread).
 A seed already trained for the whole budget, and an evaluation already written
 (``evals/<snapshot>.json``), are not run again, so an interrupted benchmark picks up where it
-stopped.
+stopped. A seed trained for less (an interrupted run, or an earlier benchmark of fewer minutes)
+is continued with ``train --resume`` up to the budget: its snapshots so far are kept, and the
+minutes after the resume include a second compile and the refill of the buffer (the buffer is not
+saved). A seed's folder whose ``config.yaml`` is not what this benchmark would train (another
+preset, another ``--set``, a preset that has changed since) is an error that names the settings,
+never reused as if it were current.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from pathlib import Path
 from supertrack.bench.compare import _cli, _last_json, _start, _stream
 from supertrack.bench.machine import machine_info
 from supertrack.errors import SupertrackError
-from supertrack.learn import checkpoint
+from supertrack.learn import checkpoint, config
 
 THRESHOLDS = (0.5, 0.95)
 HIGHER_IS_BETTER = ("normalized_episode_length", "survival_10s", "survival_60s")
@@ -61,10 +66,31 @@ def summarise(curves: dict[str, list[dict]], step_min: float) -> list[dict]:
     return out
 
 
-def _trained(run: Path, minutes: float) -> bool:
-    """Whether ``run`` holds a training of the whole budget."""
+def _trained_minutes(run: Path, wanted: config.TrainConfig) -> float | None:
+    """The minutes of training that ``run`` holds (``None``: no checkpoint, nothing to continue);
+    an error when its ``config.yaml`` is not ``wanted``."""
     ckpt = run / checkpoint.CHECKPOINT
-    return ckpt.exists() and float(checkpoint.load(ckpt)["seconds"]) >= 60.0 * minutes - 1.0
+    if not ckpt.exists():
+        return None
+    saved = run / "config.yaml"
+    if not saved.exists():
+        raise SupertrackError(f"{run} holds a checkpoint but no config.yaml: remove it, or pass another --out")
+    diff = config.differences(config.load_yaml(saved), wanted)
+    if diff:
+        raise SupertrackError(f"{run} was trained with other settings than this benchmark asks for (the run's -> "
+                              f"asked for: {'; '.join(diff)}): pass another --out, or remove {run}")
+    return float(checkpoint.load(ckpt)["seconds"]) / 60.0
+
+
+def _keep_as_snapshot(run: Path, minutes: float) -> None:
+    """Before a run is continued, keep its last checkpoint's networks as the snapshot of ``minutes``,
+    unless a snapshot of (within 0.1 min of) that time is there: the curve keeps that point."""
+    snapshots = run / "snapshots"
+    if any(abs(float(checkpoint.load(p)["minutes"]) - minutes) <= 0.1 for p in snapshots.glob("*.pt")):
+        return
+    snapshots.mkdir(exist_ok=True)
+    state = checkpoint.load(run / checkpoint.CHECKPOINT)
+    checkpoint.save_atomic({**checkpoint.networks(state), "minutes": minutes}, snapshots / f"{minutes:06.2f}min.pt")
 
 
 def _points(run: Path) -> list[tuple[str, float]]:
@@ -120,15 +146,28 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
     iterations: dict[str, int] = {}
     for seed in range(first_seed, first_seed + seeds):
         run = out / f"seed{seed}"
-        if _trained(run, minutes):
+        snapshot_set = f"snapshot_every_s={60.0 * snapshot_minutes}"
+        try:
+            wanted = config.apply_overrides(config.fresh(preset, data, seed), [snapshot_set, *sets])
+        except ValueError as e:
+            raise SupertrackError(str(e)) from None
+        done = _trained_minutes(run, wanted)
+        if done is not None and done >= minutes - 1.0 / 60:
             progress(f"[seed{seed}] already trained for {minutes:g} min ({run}); not training again")
         else:
-            if run.exists():
-                progress(f"[seed{seed}] {run} holds an unfinished training: starting it again")
-                shutil.rmtree(run)
-            cmd = _cli("train", "--data", data, "--preset", preset, "--minutes", str(minutes), "--seed", str(seed),
-                       "--out", str(run), "--set", f"snapshot_every_s={60.0 * snapshot_minutes}",
-                       *[a for s in sets for a in ("--set", s)], "--json")
+            if done is None:
+                if run.exists():
+                    progress(f"[seed{seed}] {run} holds no checkpoint: starting it again")
+                    shutil.rmtree(run)
+                cmd = _cli("train", "--data", data, "--preset", preset, "--minutes", str(minutes), "--seed",
+                           str(seed), "--out", str(run), "--set", snapshot_set,
+                           *[a for s in sets for a in ("--set", s)], "--json")
+            else:
+                progress(f"[seed{seed}] {run} holds {done:.2f} of the {minutes:g} min: continuing it (--resume)")
+                _keep_as_snapshot(run, done)
+                for stale in ("checkpoint.json", "best.json"):  # the evaluations of networks about to change
+                    (run / "evals" / stale).unlink(missing_ok=True)
+                cmd = _cli("train", "--out", str(run), "--resume", "--minutes", f"{minutes - done:.4f}", "--json")
             progress(f"[seed{seed}] {' '.join(cmd[2:])}")
             _stream(_start(cmd), f"[seed{seed}]", progress)
         iterations[f"seed{seed}"] = int(checkpoint.load(run / checkpoint.CHECKPOINT)["iteration"])

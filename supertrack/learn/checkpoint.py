@@ -27,6 +27,14 @@ def save_atomic(obj: dict, path: Path) -> None:
         os.close(dir_fd)
 
 
+RESUME_ONLY = ("wm_opt", "pol_opt", "torch_rng")  # what a checkpoint holds only to resume training
+
+
+def networks(state: dict) -> dict:
+    """A checkpoint without what only resuming needs: what a snapshot or ``best.pt`` holds."""
+    return {k: v for k, v in state.items() if k not in RESUME_ONLY}
+
+
 def load(path: Path) -> dict:
     return torch.load(Path(path), map_location="cpu", weights_only=False)
 

@@ -116,6 +116,30 @@ def preset(name: str) -> TrainConfig:
     raise ValueError(f"unknown preset {name!r}; known: ['cpu', 'paper']")
 
 
+def fresh(preset_name: str, data: str | list[str], seed: int, characters: int | None = None) -> TrainConfig:
+    """The config of a new run as ``train`` makes it, before ``--set``: the preset with the data spec,
+    the seed (the learner's and the gym's) and, if given, the number of gym characters."""
+    cfg = preset(preset_name)
+    cfg.data = [data] if isinstance(data, str) else list(data)
+    cfg.seed = cfg.gym.seed = seed
+    if characters:
+        cfg.gym.characters = characters
+    return cfg
+
+
+def differences(a, b) -> list[str]:
+    """The dotted names of the settings in which config dataclasses ``a`` and ``b`` differ, each as
+    ``name: a -> b``."""
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
+    fa, fb = flat(to_dict(a)), flat(to_dict(b))
+    return [f"{k}: {fa.get(k)!r} -> {fb.get(k)!r}" for k in sorted(fa.keys() | fb.keys()) if fa.get(k) != fb.get(k)]
+
+
 def to_dict(cfg) -> dict:
     """Any config dataclass as nested dicts."""
     return dataclasses.asdict(cfg)

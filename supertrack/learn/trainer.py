@@ -211,7 +211,7 @@ class Trainer:
 
     def _networks(self) -> dict:
         """The state without what only resuming needs (optimisers, random state)."""
-        return {k: v for k, v in self.state_dict().items() if k not in ("wm_opt", "pol_opt", "torch_rng")}
+        return checkpoint.networks(self.state_dict())
 
     def snapshot(self, minutes: float) -> Path:
         """Keep the networks as they are now in ``snapshots/<minutes>min.pt`` (a checkpoint that

@@ -12,6 +12,7 @@ import torch
 from supertrack.bench import compare as cmp
 from supertrack.bench import learning as bl
 from supertrack.errors import SupertrackError
+from supertrack.learn import config
 
 
 class FakeProcess:
@@ -28,10 +29,18 @@ class FakeProcess:
             out = Path(args[args.index("--out") + 1])
             minutes = float(args[args.index("--minutes") + 1])
             (out / "snapshots").mkdir(parents=True, exist_ok=True)
+            before = 0.0
+            if "--resume" in args:
+                before = float(torch.load(out / "checkpoint.pt")["seconds"]) / 60
+            else:  # the config.yaml that train writes
+                sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+                cfg = config.fresh(args[args.index("--preset") + 1], args[args.index("--data") + 1],
+                                   int(args[args.index("--seed") + 1]))
+                config.save_yaml(config.apply_overrides(cfg, sets), out / "config.yaml")
             for m in (1.0, 2.0, 3.0):
-                if m < minutes:
+                if before < m < before + minutes:
                     torch.save({"minutes": m + 0.01}, out / "snapshots" / f"{m:06.2f}min.pt")
-            torch.save({"seconds": 60.0 * minutes + 0.5, "iteration": 42}, out / "checkpoint.pt")
+            torch.save({"seconds": 60.0 * (before + minutes) + 0.5, "iteration": 42}, out / "checkpoint.pt")
             torch.save({"minutes": 1.5, "normalized_episode_length": 0.4}, out / "best.pt")
             self.stdout = iter(["training...\n", json.dumps({"iterations": 42}) + "\n"])
         else:
@@ -101,15 +110,49 @@ def test_finished_seeds_and_evaluations_are_not_run_again(calls: list[list[str]]
     assert set(again["per_seed"]) == {"seed0", "seed1"}
 
 
-def test_an_unfinished_training_is_started_again(calls: list[list[str]], tmp_path: Path):
+def test_a_shorter_training_is_continued_up_to_the_budget(calls: list[list[str]], tmp_path: Path):
+    """A seed trained for 2 of 4 minutes (an earlier, shorter benchmark) is resumed for the other 2: its
+    snapshots are kept, its last checkpoint is kept as the snapshot of its minutes (none was taken there),
+    the evaluations of its last checkpoint and best.pt are made again, those of its snapshots are not."""
+    bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, snapshot_minutes=1, progress=lambda m: None)
+    run = tmp_path / "seed0"
+    assert sorted(p.name for p in (run / "evals").iterdir()) == ["001.00min.json", "best.json", "checkpoint.json"]
+    calls.clear()
+    messages: list[str] = []
+    result = bl.bench_learning("deepmimic:walk", 4, 1, tmp_path, snapshot_minutes=1, progress=messages.append)
+    train = calls[0]
+    assert train[3:] == ["train", "--out", str(run), "--resume", "--minutes", "1.9917", "--json"]
+    evaluated = [c[c.index("--checkpoint") + 1] for c in calls[1:]]
+    assert evaluated == ["002.01min.pt", "003.00min.pt", str(run / "checkpoint.pt"), str(run / "best.pt")]
+    assert [p["minutes"] for p in result["per_seed"]["seed0"]["curve"]] == [1.01, 2.01, 3.01, 4.01]
+    assert any("holds 2.01 of the 4 min: continuing it (--resume)" in m for m in messages)
+
+
+def test_a_folder_without_a_checkpoint_is_started_again(calls: list[list[str]], tmp_path: Path):
     run = tmp_path / "seed0"
     run.mkdir()
-    torch.save({"seconds": 30.0, "iteration": 3}, run / "checkpoint.pt")
     (run / "stale.txt").write_text("x")
     messages: list[str] = []
     bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, snapshot_minutes=1, progress=messages.append)
-    assert [c[3] for c in calls][0] == "train" and not (run / "stale.txt").exists()
-    assert any("unfinished" in m for m in messages)
+    assert [c[3] for c in calls][0] == "train" and "--resume" not in calls[0]
+    assert not (run / "stale.txt").exists()
+    assert any("holds no checkpoint: starting it again" in m for m in messages)
+
+
+def test_a_run_of_other_settings_is_an_error_not_reused(calls: list[list[str]], tmp_path: Path):
+    """A folder trained with another --set (or under a preset that has changed since) is refused, naming the
+    setting, whether it is finished or not; nothing is trained or evaluated."""
+    bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, snapshot_minutes=1, progress=lambda m: None)
+    calls.clear()
+    for minutes in (2, 4):
+        with pytest.raises(SupertrackError, match=r"policy\.lr: 0\.0003 -> 0\.0001.*pass another --out"):
+            bl.bench_learning("deepmimic:walk", minutes, 1, tmp_path, sets=["policy.lr=1e-4"], snapshot_minutes=1,
+                              progress=lambda m: None)
+    with pytest.raises(SupertrackError, match=r"snapshot_every_s: 60\.0 -> 30\.0"):
+        bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, snapshot_minutes=0.5, progress=lambda m: None)
+    assert calls == []
+    with pytest.raises(SupertrackError, match="unknown setting 'policy.nope'"):
+        bl.bench_learning("deepmimic:walk", 2, 1, tmp_path / "other", sets=["policy.nope=1"], progress=lambda m: None)
 
 
 def test_a_seed_that_never_gets_there_has_no_minutes():
@@ -142,6 +185,9 @@ def test_train_keeps_snapshots_that_eval_takes(tmp_path: Path, monkeypatch: pyte
                  *[a for s in small for a in ("--set", s)]]) == 0
     snaps = sorted(p.name for p in (run / "snapshots").glob("*.pt"))
     assert snaps
+    # The config that train writes is the one bench learning expects of a seed it would train this way.
+    wanted = config.apply_overrides(config.fresh("cpu", "deepmimic:walk", 0), small)
+    assert config.differences(config.load_yaml(run / "config.yaml"), wanted) == []
     capsys.readouterr()
     assert main(["eval", str(run), "--checkpoint", snaps[0], "--episodes", "2", "--max-seconds", "1", "--no-plots",
                  "--json"]) == 0
