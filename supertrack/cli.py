@@ -364,17 +364,10 @@ def cmd_bench_inference(args: argparse.Namespace) -> None:
 
 # -- PPO baseline and the comparison ---------------------------------------------------------
 def cmd_baseline_ppo(args: argparse.Namespace) -> None:
-    import yaml
-
-    from supertrack.baseline.config import PPOConfig, from_dict
+    from supertrack.baseline.config import fresh, load_yaml
     from supertrack.baseline.ppo import PPOTrainer
 
-    def fresh():
-        cfg = PPOConfig(data=[args.data or DEFAULT_DATA], seed=args.seed or 0)
-        cfg.gym.seed = cfg.seed
-        return cfg
-
-    out, cfg, char, ref = _prepare_run(args, lambda p: from_dict(yaml.safe_load(p.read_text())), fresh)
+    out, cfg, char, ref = _prepare_run(args, load_yaml, lambda: fresh(args.data or DEFAULT_DATA, args.seed or 0))
     print(f"baseline ppo: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), "
           f"{cfg.gym.characters} characters x {cfg.steps_per_update} steps an update; run folder {out}", flush=True)
     trainer = PPOTrainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
 
 from supertrack.learn.config import build
 from supertrack.learn.networks import NetConfig
@@ -68,6 +71,17 @@ class PPOConfig:
         if self.samples_per_update % self.batch:
             raise ValueError(f"samples_per_update ({self.samples_per_update}) must be a multiple of "
                              f"batch ({self.batch})")
+
+
+def fresh(data: str, seed: int) -> PPOConfig:
+    """The config of a new PPO run as ``baseline ppo`` makes it, before ``--set``."""
+    cfg = PPOConfig(data=[data], seed=seed)
+    cfg.gym.seed = seed
+    return cfg
+
+
+def load_yaml(path: Path) -> PPOConfig:
+    return from_dict(yaml.safe_load(Path(path).read_text()))
 
 
 def from_dict(d: dict) -> PPOConfig:

@@ -4,7 +4,9 @@ Each step is the real command in its own process, one after the other so that ea
 the machine to itself: ``supertrack train --preset cpu``, ``supertrack baseline ppo``, then
 ``supertrack eval`` of both (same episodes, horizon and seed; the two evaluations run side by side,
 one thread each). A step whose output is already in the folder (``<name>.done.json``) is not run
-again, so an interrupted comparison picks up where it stopped.
+again, so an interrupted comparison picks up where it stopped; a run in the folder trained with
+other settings (a preset changed since, another seed) or for fewer minutes is an error, never
+reused as if it were this comparison's.
 """
 
 from __future__ import annotations
@@ -15,9 +17,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+from supertrack.baseline import config as ppo_config
 from supertrack.bench.machine import machine_info
 from supertrack.errors import SupertrackError
 from supertrack.eval.plots import plot_compare
+from supertrack.learn import checkpoint
+from supertrack.learn import config as st_config
 
 METHODS = {"supertrack": "SuperTrack (cpu preset)", "ppo": "PPO (rsl_rl, Table 3)"}
 RATIO_KEYS = ("normalized_episode_length", "survival_10s", "pos_err_l_m", "pos_err_w_m", "rot_err_rad")
@@ -49,6 +54,16 @@ def _last_json(lines: list[str], what: str) -> dict:
     raise SupertrackError(f"{what} printed no JSON line")
 
 
+def check_settings(run: Path, saved, wanted) -> None:
+    """Refuse a run folder whose saved config is not ``wanted``, naming the settings that differ:
+    the bench commands reuse what their folders hold, and a folder trained under other settings (a
+    preset that has changed since) must not pass for a run of the settings asked for."""
+    diff = st_config.differences(saved, wanted)
+    if diff:
+        raise SupertrackError(f"{run} was trained with other settings than this benchmark asks for (the run's -> "
+                              f"asked for: {'; '.join(diff)}): pass another --out, or remove {run}")
+
+
 def ratio(a: float | None, b: float | None) -> float | None:
     """``a / b``; None where it is undefined (``b`` zero or missing)."""
     if a is None or b is None or b == 0:
@@ -73,9 +88,20 @@ def compare(data: str, minutes: float, seed: int, out: str | Path, episodes: int
         "ppo": _cli("baseline", "ppo", "--data", data, "--minutes", str(minutes), "--seed", str(seed),
                     "--out", str(out / "ppo"), "--json"),
     }
+    wanted = {"supertrack": (st_config.load_yaml, st_config.fresh("cpu", data, seed)),
+              "ppo": (ppo_config.load_yaml, ppo_config.fresh(data, seed))}
     trained = {}
     for name, cmd in train.items():
         done = out / f"{name}.done.json"
+        run = out / name
+        if (run / "config.yaml").exists():
+            load, cfg = wanted[name]
+            check_settings(run, load(run / "config.yaml"), cfg)
+        if done.exists() and (run / "checkpoint.pt").exists():
+            held = float(checkpoint.load(run / "checkpoint.pt")["seconds"]) / 60
+            if held < minutes - 1.0 / 60:
+                raise SupertrackError(f"{run} was trained for {held:.1f} min, not the {minutes:g} asked for: pass "
+                                      f"another --out, or remove {out}")
         if done.exists():
             progress(f"[{name}] already trained ({done}); not training again")
             trained[name] = json.loads(done.read_text())

@@ -24,7 +24,7 @@ import shutil
 import statistics
 from pathlib import Path
 
-from supertrack.bench.compare import _cli, _last_json, _start, _stream
+from supertrack.bench.compare import _cli, _last_json, _start, _stream, check_settings
 from supertrack.bench.machine import machine_info
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint, config
@@ -75,10 +75,7 @@ def _trained_minutes(run: Path, wanted: config.TrainConfig) -> float | None:
     saved = run / "config.yaml"
     if not saved.exists():
         raise SupertrackError(f"{run} holds a checkpoint but no config.yaml: remove it, or pass another --out")
-    diff = config.differences(config.load_yaml(saved), wanted)
-    if diff:
-        raise SupertrackError(f"{run} was trained with other settings than this benchmark asks for (the run's -> "
-                              f"asked for: {'; '.join(diff)}): pass another --out, or remove {run}")
+    check_settings(run, config.load_yaml(saved), wanted)
     return float(checkpoint.load(ckpt)["seconds"]) / 60.0
 
 

@@ -6,9 +6,12 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
+from supertrack.baseline import config as ppo_config
 from supertrack.bench import compare as cmp
 from supertrack.errors import SupertrackError
+from supertrack.learn import config as st_config
 
 EVALS = {
     "supertrack": {"normalized_episode_length": 0.9, "normalized_episode_length_ci95": 0.05,
@@ -34,6 +37,10 @@ class FakeProcess:
             out.mkdir(parents=True, exist_ok=True)
             rows = [{"seconds": 60.0 * i, "normalized_episode_length": 0.1 + 0.01 * i} for i in range(5)]
             (out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+            data, seed = args[args.index("--data") + 1], int(args[args.index("--seed") + 1])
+            cfg = ppo_config.fresh(data, seed) if name == "ppo" else st_config.fresh("cpu", data, seed)
+            st_config.save_yaml(cfg, out / "config.yaml")
+            torch.save({"seconds": 60.0 * float(args[args.index("--minutes") + 1]) + 0.5}, out / "checkpoint.pt")
             self.stdout = iter(["training...\n", json.dumps({"iterations": 7, "samples": 700}) + "\n"])
         else:
             self.stdout = iter(["evaluating...\n", json.dumps(EVALS[name]) + "\n"])
@@ -80,6 +87,31 @@ def test_an_unfinished_run_is_not_overwritten(calls: list[list[str]], tmp_path: 
     (tmp_path / "supertrack" / "checkpoint.pt").write_bytes(b"")
     with pytest.raises(SupertrackError, match="unfinished run"):
         cmp.compare("deepmimic:walk", 1, 0, tmp_path, progress=lambda m: None)
+    assert calls == []
+
+
+def test_a_folder_of_other_settings_or_fewer_minutes_is_refused(calls: list[list[str]], tmp_path: Path):
+    """A comparison's folder trained under a preset that has changed since (here: another world-model
+    learning rate in its config.yaml), or for fewer minutes than asked, is an error naming why; nothing runs."""
+    cmp.compare("deepmimic:walk", 1, 0, tmp_path, progress=lambda m: None)
+    calls.clear()
+    with pytest.raises(SupertrackError, match="trained for 1.0 min, not the 2 asked for"):
+        cmp.compare("deepmimic:walk", 2, 0, tmp_path, progress=lambda m: None)
+    saved = tmp_path / "supertrack" / "config.yaml"
+    old = st_config.load_yaml(saved)
+    old.world_model.lr = 1e-3
+    st_config.save_yaml(old, saved)
+    with pytest.raises(SupertrackError, match=r"world_model\.lr: 0\.001 -> 0\.003.*pass another --out"):
+        cmp.compare("deepmimic:walk", 1, 0, tmp_path, progress=lambda m: None)
+    assert calls == []
+    other = tmp_path / "other"
+    cmp.compare("deepmimic:walk", 1, 0, other, progress=lambda m: None)
+    calls.clear()
+    cfg = ppo_config.load_yaml(other / "ppo" / "config.yaml")
+    cfg.gamma = 0.9
+    st_config.save_yaml(cfg, other / "ppo" / "config.yaml")
+    with pytest.raises(SupertrackError, match=r"gamma: 0\.9 -> 0\.99"):  # PPO's folder is checked too
+        cmp.compare("deepmimic:walk", 1, 0, other, progress=lambda m: None)
     assert calls == []
 
 
