@@ -15,6 +15,7 @@ from supertrack.character.character import Character
 from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
+from supertrack.learn.collector import Collector
 from supertrack.learn.config import TrainConfig, apply_overrides, load_yaml, preset
 from supertrack.learn.networks import NetConfig
 from supertrack.learn.trainer import Trainer
@@ -484,3 +485,56 @@ def test_first_batch_loss_weights_and_bad_settings(character: Character, referen
         apply_overrides(bad, [f"{key}={value}"])
         with pytest.raises(SupertrackError, match=match):
             make_trainer(character, reference, tmp_path / key, cfg=bad)
+
+
+@pytest.mark.parametrize("lag", [1, 3])
+def test_the_gyms_policy_is_at_most_policy_lag_updates_old(character: Character, reference: Reference,
+                                                          tmp_path: Path, lag: int):
+    """policy_lag=N: whenever the gym acts, its policy is the learner's of an update at most N - 1 behind the
+    learner (so at most N updates old once the learner steps), with the weights of that update."""
+    cfg = tiny_config()
+    cfg.gym_inline, cfg.policy_lag = True, lag
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    learner_at: dict[int, float] = {}  # the learner's weights (a fingerprint) after each update
+    seen: list[tuple[int, int, float]] = []  # (learner's update, gym policy's version, its fingerprint) per act
+
+    def fingerprint(policy) -> float:
+        return float(sum(p.detach().double().sum() for p in policy.parameters()))
+
+    act, update = tr.collector.act, tr.collector.update_policy
+
+    def spy_act(sim, kin_next):
+        if tr.collector.policy is not None:
+            seen.append((tr.iteration, tr.collector.policy_version, fingerprint(tr.collector.policy)))
+        return act(sim, kin_next)
+
+    def spy_update(policy, version):
+        learner_at[version] = fingerprint(policy)
+        update(policy, version)
+
+    tr.collector.act, tr.collector.update_policy = spy_act, spy_update
+    learner_at[0] = fingerprint(tr.models.policy)
+    tr.run(iterations=10)
+    acted = [(i, v, f) for i, v, f in seen if i > 0]
+    assert acted and all(0 <= i - v <= lag - 1 for i, v, _ in acted)
+    assert max(i - v for i, v, _ in acted) == lag - 1  # not fresher than asked either
+    assert all(f == pytest.approx(learner_at[v], rel=0, abs=1e-9) for _, v, f in seen)
+
+
+def test_keep_fraction_keeps_that_share_of_episodes(character: Character, reference: Reference, tmp_path: Path):
+    """keep_fraction=0.3: about 30% of the gathered episodes go into the buffer (the rest still count in the
+    training curve), drawn from the collector's own generator."""
+    draws = Collector(None, None, sigma=0.1, keep_fraction=0.3, seed=0)
+    share = statistics.mean(draws._keep() for _ in range(5000))
+    assert share == pytest.approx(0.3, abs=0.02)  # 3 binomial standard deviations
+    assert all(Collector(None, None, sigma=0.1, seed=0)._keep() for _ in range(100))  # the default keeps all
+    cfg = tiny_config()
+    cfg.keep_fraction = 0.3
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    drained: list[bool] = []
+    drain = tr.collector.drain
+    tr.collector.drain = lambda wait_s=0.0: [(ep, kept) for ep, kept in drain(wait_s) if drained.append(kept) or True]
+    tr.run(iterations=20)
+    assert len(drained) >= 40 and tr.buffer.episodes_added == sum(drained)
+    assert 0.1 < sum(drained) / len(drained) < 0.5
+    assert len(tr.recent_lengths) == min(len(drained), tr.recent_lengths.maxlen or len(drained))
