@@ -17,7 +17,7 @@ from supertrack.errors import SupertrackError
 from supertrack.mocap import bvh, deepmimic
 from supertrack.mocap.skeleton import Clip, Skeleton, make_seamless, resample, resample_at, y_up_to_z_up
 from supertrack.mocap.sources import DataSource, Progress, combine, resolve_each
-from supertrack.mocap.spec import split_spec
+from supertrack.mocap.spec import split_weighted
 
 FPS = 60.0
 _DOFS = {"none": "free", "spherical": "ball", "revolute": "hinge", "fixed": "fixed"}
@@ -162,9 +162,10 @@ def cut_clip(clip: Clip, start_s: float, end_s: float | None) -> Clip:
 
 def load_database(spec: str | list[str], units: str | None = None, progress: Progress = print) -> Database:
     """Resolve a data spec (see :func:`supertrack.mocap.sources.resolve`, and
-    :mod:`supertrack.mocap.spec` for ``#exclude=`` and ``#seconds=``) and load every clip."""
+    :mod:`supertrack.mocap.spec` for ``#exclude=``, ``#seconds=`` and the weights) and load every
+    clip. A clip's sampling weight is its duration times its spec's weight."""
     specs = [spec] if isinstance(spec, str) else list(spec)
-    parsed = [split_spec(str(s)) for s in specs]
+    parsed = [item for s in specs for item in split_weighted(str(s))]
     parts = resolve_each([base for base, _ in parsed], progress)
     source: DataSource = combine(parts)  # one kind, one character
     named = [part.paths for part in parts]
@@ -176,7 +177,7 @@ def load_database(spec: str | list[str], units: str | None = None, progress: Pro
     else:
         loaded = {p: load_bvh(p, units) for p in source.paths}
         _check_one_skeleton(list(loaded.values()))
-    clips, tags, seen, excluded = [], [], set(), []
+    clips, tags, weights, seen, excluded = [], [], [], set(), []
     for (_, opts), paths in zip(parsed, named, strict=True):
         for path in paths:
             clip = loaded[path]
@@ -191,11 +192,11 @@ def load_database(spec: str | list[str], units: str | None = None, progress: Pro
             seen.add((path, clip.name))
             clips.append(clip)
             tags.append(words)
+            weights.append(max(clip.duration, 1.0 / FPS) * opts.weight)
     if not clips:
         known = sorted(set().union(*(clip_tags(c, source.kind) for c in loaded.values())))
         raise SupertrackError(f"#exclude= leaves no clip of {', '.join(specs)} (left out: {', '.join(excluded)}); "
                               f"the clips' tags: {known}")
-    weights = [max(c.duration, 1.0 / FPS) for c in clips]
     return Database(clips, weights, tags, source.kind, source.character)
 
 

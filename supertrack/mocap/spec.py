@@ -6,17 +6,27 @@
 - ``#seconds=A-B``: keep only seconds ``A`` to ``B`` of each clip the spec names (``A-`` to the end,
   ``-B`` from the start), e.g. ``lafan1/ground2_subject2.bvh#seconds=0-12.5``.
 
-Both may be given, in either order: ``lafan1#exclude=ground#seconds=5-``. The options travel with the
+- ``#weight=W``: draw reference-state starts from this spec's clips ``W`` times as often per second
+  of motion as from the others (the default draws every second of every clip alike); after
+  ``deepmimic:``, ``NAME*W`` weighs one clip of the list, e.g. ``deepmimic:walk*10,run,jump``
+  (a clip named twice keeps its first weight).
+
+They may be given in any order: ``lafan1#exclude=ground#seconds=5-``. The options travel with the
 spec string, so a run's ``config.yaml`` keeps them and every later command reads the same clips.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import re
 from dataclasses import dataclass
 
 from supertrack.errors import SupertrackError
 
-KEYS = ("exclude", "seconds")
+KEYS = ("exclude", "seconds", "weight")
+_SCHEME = "deepmimic:"
+_WEIGHTED = re.compile(r"^(?P<name>[^*]+)\*(?P<weight>[^*]+)$")  # NAME*W in a deepmimic: list
 
 
 @dataclass(frozen=True)
@@ -26,6 +36,7 @@ class SpecOptions:
     exclude: frozenset[str] = frozenset()
     start_s: float = 0.0
     end_s: float | None = None
+    weight: float = 1.0  # of the starts drawn per second of these clips, against the others'
 
     @property
     def cut(self) -> bool:
@@ -38,6 +49,7 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
     base, *parts = spec.split("#")
     exclude: set[str] = set()
     span: tuple[float, float | None] = (0.0, None)
+    weight = 1.0
     seen = set()
     for part in parts:
         key, eq, value = part.partition("=")
@@ -52,9 +64,39 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
             exclude = {t.strip().lower() for t in value.split(",") if t.strip()}  # tags match in any case
             if not exclude:
                 raise SupertrackError(f"data spec '{spec}': #exclude= names no tag")
+        elif key == "weight":
+            weight = _weight(spec, f"#weight={value}", value)
         else:
             span = _seconds(spec, value)
-    return base.strip(), SpecOptions(frozenset(exclude), *span)
+    return base.strip(), SpecOptions(frozenset(exclude), *span, weight)
+
+
+def split_weighted(spec: str) -> list[tuple[str, SpecOptions]]:
+    """:func:`split_spec`, with a ``deepmimic:`` list that weighs some of its clips (``walk*10,run``)
+    split into one spec per clip, each with its weight (times any ``#weight=``), in the list's order."""
+    base, opts = split_spec(spec)
+    if not base.lower().startswith(_SCHEME) or "*" not in base:
+        return [(base, opts)]
+    out = []
+    for item in (n.strip() for n in base[len(_SCHEME):].split(",")):
+        if not item:
+            continue
+        m = _WEIGHTED.match(item)
+        name, weight = (m["name"].strip(), _weight(spec, item, m["weight"])) if m else (item, 1.0)
+        if "*" in name:
+            raise SupertrackError(f"data spec '{spec}': '{item}' is not NAME or NAME*WEIGHT")
+        out.append((_SCHEME + name, dataclasses.replace(opts, weight=opts.weight * weight)))
+    return out
+
+
+def _weight(spec: str, part: str, value: str) -> float:
+    try:
+        w = float(value)
+    except ValueError:
+        w = float("nan")
+    if not (math.isfinite(w) and w > 0):
+        raise SupertrackError(f"data spec '{spec}': '{part}' needs a weight above 0, not '{value}'")
+    return w
 
 
 def _seconds(spec: str, value: str) -> tuple[float, float | None]:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import SHARED_DATA, chain_bvh_text
+from conftest import SHARED_DATA, chain_bvh_text, write_synthetic_deepmimic
 
 from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_angle, quat_from_axis_angle
@@ -157,6 +158,24 @@ def test_seconds_keep_a_span_of_each_clip(tmp_path: Path):
     assert past_end.name == "a[0.5-1s]" and past_end.num_frames == 31  # named after the span kept
     with pytest.raises(SupertrackError, match="fewer than two frames"):
         load_database(f"{path}#seconds=2-3", progress=quiet)
+
+
+def test_weights_scale_each_specs_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """A clip's sampling weight is its duration times its spec's weight: ``#weight=`` on a file, ``NAME*W`` in a
+    deepmimic: list (here two synthetic DeepMimic clips of one length, so walk's weight is 10 times run's); a clip
+    named twice keeps the weight of its first naming."""
+    a, b = tiny_bvh(tmp_path / "a.bvh", frames=31), tiny_bvh(tmp_path / "b.bvh", frames=16)
+    db = load_database([f"{a}#weight=3", str(b)], progress=quiet)
+    assert db.weights == pytest.approx([3 * 1.0, 0.5])
+    motion = write_synthetic_deepmimic(tmp_path / "dm")
+    for name in ("walk", "run"):
+        shutil.copy(motion, tmp_path / "dm" / f"humanoid3d_{name}.txt")
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(tmp_path / "dm"))
+    db = load_database("deepmimic:walk*10,run", progress=quiet)
+    assert [c.name for c in db.clips] == ["walk", "run"]
+    assert db.weights[0] == pytest.approx(10 * db.weights[1]) and db.weights[1] == pytest.approx(db.clips[1].duration)
+    again = load_database(["deepmimic:walk*10", "deepmimic:walk,run"], progress=quiet)
+    assert [c.name for c in again.clips] == ["walk", "run"] and again.weights == pytest.approx(db.weights)
 
 
 def test_two_skeletons_in_one_database_raise(tmp_path: Path):

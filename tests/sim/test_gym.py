@@ -421,3 +421,19 @@ def test_the_fall_rule_worked_by_hand():
     assert has_fallen(pos, ref_head_z, 1, length, GymConfig()).tolist() == [False, True, False, False]
     pos[2, 0, 0] = float("nan")
     assert has_diverged(pos).tolist() == [False, False, True, False]
+
+
+def test_starts_are_drawn_by_the_clips_weights(character: Character):
+    """Reference-state starts pick a clip with probability weight / sum of weights (a data spec's walk*10 against
+    run: about 10 starts in 11 from walk), and a frame uniformly within it."""
+    walk, run_ = synthetic_clip(frames=61), synthetic_clip(frames=61)
+    ref = build_reference([walk, run_], character, weights=[10 * walk.duration, run_.duration])
+    gym = make_gym(character, ref)
+    try:
+        clip, frame = gym.shards[0]._take_starts(START_POOL)[:2]
+    finally:
+        gym.close()
+    share = (clip == 0).double().mean().item()
+    sd = (10 / 11 * 1 / 11 / START_POOL) ** 0.5
+    assert abs(share - 10 / 11) < 4 * sd
+    assert 0 <= int(frame.min()) and int(frame.max()) < 60 and frame.double().std() > 10
