@@ -41,7 +41,7 @@ OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
 def build_policy(cfg: PPOConfig, character: Character, state_norm: Normalizer) -> Policy:
     """The deterministic policy (the actor's mean) in SuperTrack's form."""
     return Policy(character.num_bodies, character.num_joints, cfg.policy.net, state_norm,
-                  character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha)
+                  character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha, absolute=cfg.gym.targets == "absolute")
 
 
 def build_ppo(cfg: PPOConfig, env: TrackingEnv) -> PPO:

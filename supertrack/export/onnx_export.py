@@ -167,8 +167,11 @@ def export_run(run, out: str | Path, precision: str = "fp32", check_frames: int 
     out = Path(out)
     if out.suffix != ".onnx":
         raise SupertrackError(f"--out {out}: give a file name ending in .onnx")
-    out.parent.mkdir(parents=True, exist_ok=True)
     char, ref, gym = run.character, run.reference, run.config.gym
+    if gym.targets != "offset":
+        raise SupertrackError(f"{run.path}: export takes policies of offset targets; this run's are "
+                              f"gym.targets={gym.targets} (the paper's comparison setting, §6)")
+    out.parent.mkdir(parents=True, exist_ok=True)
     policy = run.models.policy.cpu().eval()
     write_policy(policy, char, out, precision, gym.target_velocity)
     idx = torch.linspace(0, ref.num_frames - 2, min(check_frames, ref.num_frames - 1)).long()

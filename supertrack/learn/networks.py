@@ -73,12 +73,15 @@ class Policy(nn.Module):
     """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]``; hinge offsets on their axis."""
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
-                 hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0):
+                 hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0,
+                 absolute: bool = False):
         """``init_scale`` multiplies the last layer's initial weights (and, unless it is 1, zeroes its bias),
-        so that a small value starts the policy near plain PD (zero offsets)."""
+        so that a small value starts the policy near plain PD (zero offsets). ``absolute``: the outputs
+        are the targets themselves, not offsets from the mocap (``gym.targets=absolute``)."""
         super().__init__()
         self.joints = joints
         self.alpha = alpha
+        self.absolute = absolute
         self.state_norm = state_norm
         self.register_buffer("hinge_axes", hinge_axes.clone().float())
         self.register_buffer("hinge_mask", hinge_mask.clone())
@@ -102,10 +105,10 @@ class Policy(nn.Module):
         return mask_hinges(offsets, self.hinge_axes, self.hinge_mask)
 
     def targets(self, offsets: Tensor, kin_rot: Tensor) -> Tensor:
-        """PD target rotations ``exp(alpha/2 o) (x) k``."""
-        return pd_targets(offsets, kin_rot, self.alpha)
+        """PD target rotations ``exp(alpha/2 o) (x) k`` (``exp(alpha/2 o)`` with absolute targets), unmasked."""
+        return pd_targets(offsets, kin_rot, self.alpha, self.absolute)
 
     def noisy_targets(self, offsets: Tensor, noise: Tensor, kin_rot: Tensor) -> Tensor:
         """The PD targets of ``offsets + noise`` with the sum masked to the hinge axes, as the gym
         sends them (the gym masks what its policy and noise give together)."""
-        return masked_pd_targets(offsets + noise, kin_rot, self.hinge_axes, self.hinge_mask, self.alpha)
+        return masked_pd_targets(offsets + noise, kin_rot, self.hinge_axes, self.hinge_mask, self.alpha, self.absolute)

@@ -61,7 +61,7 @@ def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) ->
     b, j = character.num_bodies, character.num_joints
     wm = WorldModel(b, j, cfg.world_model.net, stats)
     pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha,
-                 init_scale=cfg.policy.init_scale)
+                 init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute")
     return Models(wm, pol)
 
 

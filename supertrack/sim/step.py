@@ -25,7 +25,8 @@ from torch import Tensor
 
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
-from supertrack.math.targets import ALPHA, masked_pd_targets
+from supertrack.errors import SupertrackError
+from supertrack.math.targets import ALPHA, TARGETS, masked_pd_targets
 from supertrack.state import BodyState, FrameLayout
 
 START_POOL = 1024  # random starts a shard draws and places at a time
@@ -51,9 +52,16 @@ class GymConfig:
     min_frames: int = 48  # falls are not checked before this many frames
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
     alpha: float = ALPHA  # rad, offset scale
+    targets: str = "offset"  # the policy's output: "offset" from the mocap's rotation, or "absolute" (§6)
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
     compile: bool = False  # torch.compile the step's maths (StepMaths: faster steps, ~1 min to start)
     seed: int = 0
+
+
+def check_gym(cfg: GymConfig) -> None:
+    """Refuse gym settings with no meaning, naming the setting."""
+    if cfg.targets not in TARGETS:
+        raise SupertrackError(f"gym.targets={cfg.targets!r}: one of {list(TARGETS)}")
 
 
 def has_fallen(sim_pos: Tensor, ref_head_z: Tensor, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
@@ -140,6 +148,7 @@ class StepMaths:
     """
 
     def __init__(self, kin: Kinematics, ref: Reference, lift: Tensor, cfg: GymConfig):
+        check_gym(cfg)
         self.kin = kin
         self.ref = ref
         self.lift = lift  # [F] height that lifts each reference frame clear of the floor
@@ -155,7 +164,8 @@ class StepMaths:
         """``targets(offsets [N, J, 3], K_next, S, K) -> Targets``: the PD targets of ``offsets`` on
         the reference one frame on, and the record row of ``(S, K, T)``."""
         c = self.kin.character
-        target_rot = masked_pd_targets(offsets.float(), nxt.joint_rot, c.hinge_axes[1:], c.hinge_mask, self.cfg.alpha)
+        target_rot = masked_pd_targets(offsets.float(), nxt.joint_rot, c.hinge_axes[1:], c.hinge_mask, self.cfg.alpha,
+                                       self.cfg.targets == "absolute")
         target_vel = nxt.joint_vel if self.cfg.target_velocity else torch.zeros_like(nxt.joint_vel)
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
         row = self.frame_layout.pack(sim, kin, target_rot, target_vel)

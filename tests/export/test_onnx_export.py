@@ -180,6 +180,18 @@ def test_unknown_precision_is_refused(character: Character, reference: Reference
         write_policy(small_policy(character, reference), character, tmp_path / "p.onnx", precision="bf16")
 
 
+def test_a_run_of_absolute_targets_is_refused(character: Character, reference: Reference, tmp_path: Path):
+    """The graph builds exp(alpha/2 o) (x) k: a gym.targets=absolute run (the paper's comparison setting) is
+    refused with the reason, and nothing is written."""
+    from supertrack.errors import SupertrackError
+
+    run = make_run(character, reference, tmp_path)
+    run.config.gym.targets = "absolute"
+    with pytest.raises(SupertrackError, match="export takes policies of offset targets.*gym.targets=absolute"):
+        export_run(run, tmp_path / "out" / "p.onnx")
+    assert not (tmp_path / "out").exists()
+
+
 # -- the sidecar and the files beside the .onnx -----------------------------------------------
 def test_sidecar_lists_names_in_order(exported: Path, character: Character):
     """The sidecar lists bodies, joints (body j+1 to its parent), inputs, outputs, rates and gains in order."""

@@ -39,15 +39,18 @@ MAKERS = {"deepmimic_walk": lambda mp, _: deepmimic_walk(mp),
           "synthetic": lambda _, tmp: _synthetic(tmp)}
 
 
+@pytest.mark.parametrize("targets", ["offset", "absolute"])
 @pytest.mark.parametrize("which", list(MAKERS))
-def test_rollout_targets_equal_the_gyms(which: str, monkeypatch: pytest.MonkeyPatch, tmp_path):
+def test_rollout_targets_equal_the_gyms(which: str, targets: str, monkeypatch: pytest.MonkeyPatch, tmp_path):
+    """For offset targets and for absolute ones (gym.targets)."""
     character: Character
     character, ref = MAKERS[which](monkeypatch, tmp_path)
     torch.manual_seed(0)
     pol = Policy(character.num_bodies, character.num_joints, NetConfig(2, 32),
                  Normalizer.empty(16 * character.num_bodies + 3), character.hinge_axes[1:], character.hinge_mask,
-                 init_scale=30.0)  # large offsets, so that an unmasked sum would differ visibly
-    gym = Gym(character, ref, GymConfig(characters=6, threads=1, compile=False))
+                 init_scale=30.0,  # large offsets, so that an unmasked sum would differ visibly
+                 absolute=targets == "absolute")
+    gym = Gym(character, ref, GymConfig(characters=6, threads=1, compile=False, targets=targets))
     try:
         shard = gym.shards[0]
         sim = shard.sim

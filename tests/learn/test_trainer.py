@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import statistics
 from pathlib import Path
 
@@ -538,3 +539,20 @@ def test_keep_fraction_keeps_that_share_of_episodes(character: Character, refere
     assert len(drained) >= 40 and tr.buffer.episodes_added == sum(drained)
     assert 0.1 < sum(drained) / len(drained) < 0.5
     assert len(tr.recent_lengths) == min(len(drained), tr.recent_lengths.maxlen or len(drained))
+
+
+def test_absolute_targets_reach_the_policy_and_train(character: Character, reference: Reference, tmp_path: Path):
+    """gym.targets=absolute (saved in config.yaml) makes the learner's policy, and the gym's copy, one of absolute
+    targets; a short run trains with finite losses, and the networks built from the saved config (as eval does)
+    are of the same kind."""
+    from supertrack.learn.trainer import build_models, empty_stats
+
+    cfg = tiny_config()
+    cfg.gym.targets = "absolute"
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    assert tr.models.policy.absolute
+    tr.run(iterations=3)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(rows[-1][k]) for k in ("world_model/pos", "policy/lpos"))
+    assert tr.collector.policy.absolute
+    assert build_models(load_yaml(tmp_path / "config.yaml"), character, empty_stats(character)).policy.absolute

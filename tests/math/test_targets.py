@@ -74,3 +74,21 @@ def test_mask_hinges_without_hinges_is_identity():
     """With no hinge in the mask the offsets come back untouched."""
     o = torch.randn(4, 3, 3)
     assert torch.equal(mask_hinges(o, torch.eye(3), torch.zeros(3, dtype=torch.bool)), o)
+
+
+def test_absolute_targets_ignore_the_mocap():
+    """gym.targets=absolute: t = exp(alpha/2 o), whatever k is: zero output is the rest pose (identity), and
+    o = (0, 0, 1) (pi/2) / alpha is qz90 on any k; masked_pd_targets masks the hinges first, as for offsets."""
+    from supertrack.math.targets import masked_pd_targets
+
+    g = torch.Generator().manual_seed(2)
+    kin = quat_normalize(torch.randn(4, 3, 4, generator=g, dtype=D))
+    ident = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=D).expand(4, 3, 4)
+    assert torch.allclose(pd_targets(torch.zeros(4, 3, 3, dtype=D), kin, absolute=True), ident)
+    o = torch.zeros(4, 3, 3, dtype=D)
+    o[..., 2] = (math.pi / 2) / ALPHA
+    assert torch.allclose(pd_targets(o, kin, absolute=True), QZ90.expand(4, 3, 4))
+    axes = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]], dtype=D)
+    mask = torch.tensor([True, True, False])
+    t = masked_pd_targets(o, kin, axes, mask, absolute=True)  # joint 0's hinge (x) drops the z offset
+    assert torch.allclose(t[:, 0], ident[:, 0]) and torch.allclose(t[:, 1:], QZ90.expand(4, 2, 4))

@@ -10,6 +10,7 @@ from conftest import synthetic_clip
 
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference, build_reference
+from supertrack.errors import SupertrackError
 from supertrack.math.targets import ALPHA, pd_targets
 from supertrack.sim.gym import Gym
 from supertrack.sim.shard import Episode
@@ -149,6 +150,22 @@ def test_policy_sees_state_and_next_reference_and_offsets_shape_targets(characte
     expected = pd_targets(torch.full((18, 3), 0.1), once_ref.joint_rot[51], ALPHA)
     assert torch.allclose(rec_target_rot[0, 0], expected, atol=1e-6)
     assert torch.allclose(rec_sim[:, 0, :, :3], sim0[0])
+
+
+def test_absolute_targets_are_the_policys_rotations(character: Character, once_ref: Reference):
+    """gym.targets=absolute: the gym sends exp(alpha/2 o) itself (the mocap's rotation unused), and the zero
+    policy's target is the rest pose; a gym.targets of no meaning is refused."""
+    gym = make_gym(character, once_ref, targets="absolute")
+    place_all(gym, 50)
+    gym.step(lambda sim, kin_next: torch.full((sim.pos.shape[0], sim.pos.shape[1] - 1, 3), 0.1))
+    gym.close()
+    slots = gym.shards[0].slots
+    rot = slots.layout.split(slots.rows)[2][0, 0]  # [J, 4], the first character's recorded targets
+    assert torch.allclose(rot, pd_targets(torch.full((18, 3), 0.1), once_ref.joint_rot[51], ALPHA, absolute=True),
+                          atol=1e-6)
+    assert not torch.allclose(rot, pd_targets(torch.full((18, 3), 0.1), once_ref.joint_rot[51], ALPHA), atol=1e-3)
+    with pytest.raises(SupertrackError, match=r"gym.targets='relative': one of \['offset', 'absolute'\]"):
+        make_gym(character, once_ref, targets="relative")
 
 
 def test_zero_policy_gives_zero_offsets():
