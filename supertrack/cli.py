@@ -471,6 +471,44 @@ def _add_learning_parser(bench) -> None:
     bl.set_defaults(fn=cmd_bench_learning)
 
 
+def _add_experiment_parser(sub) -> None:
+    from supertrack.bench.experiment import EXPERIMENTS
+
+    listing = "; ".join(f"{e.name} ({len(e.variants)} variants)" for e in EXPERIMENTS.values())
+    xp = sub.add_parser("experiment", help="one of the paper's experiments at this machine's scale",
+                        description=f"Experiments: {listing}. Each variant is trained and evaluated by bench "
+                                    "learning; NAME.json and NAME.png go into --out.")
+    xp.add_argument("name", choices=list(EXPERIMENTS), help="the experiment")
+    xp.add_argument("--minutes", type=float, default=None, help="training time of each variant and seed "
+                                                                "(default: the experiment's, 7.5 or 10)")
+    xp.add_argument("--seeds", type=int, default=None, help="seeds a variant (default: the experiment's, mostly 1)")
+    xp.add_argument("--data", default=None, help="data spec (default: the experiment's, deepmimic:walk)")
+    xp.add_argument("--episodes", type=int, default=32, help="evaluation episodes of each snapshot (default 32)")
+    xp.add_argument("--out", default=None, help="folder (default runs/experiment_<name>)")
+    xp.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    xp.set_defaults(fn=cmd_experiment)
+
+
+def cmd_experiment(args: argparse.Namespace) -> None:
+    from supertrack.bench.experiment import run_experiment
+
+    out = args.out or f"runs/experiment_{args.name}"
+    result = run_experiment(args.name, out, args.minutes, args.seeds, args.data, args.episodes,
+                            progress=lambda m: print(m, flush=True))
+    print(f"experiment {args.name} on {result['data']}, {result['seeds']} seed(s) x {result['minutes']:g} min; "
+          f"paper: {result['claim']}")
+    for label, r in result["variants"].items():
+        f = r["final"] or {}
+        print(f"  {label}: final episode length {f.get('normalized_episode_length_median', float('nan')):.3f} "
+              f"(worst {f.get('normalized_episode_length_worst', float('nan')):.3f}), survival at 10 s "
+              f"{f.get('survival_10s_median', float('nan')):.2f}, joint rotation error "
+              f"{f.get('rot_err_rad_median', float('nan')):.3f} rad; first >= 0.5 at "
+              f"{r['minutes_to_0.5_median']} min")
+    print(f"wrote {Path(out) / (args.name + '.json')} and {result['png']}")
+    if args.json:
+        _print_json(result)
+
+
 def _add_export_parsers(sub, bench) -> None:
     """``export``, ``eval-onnx`` and ``bench inference``."""
     ex = sub.add_parser("export", help="the trained policy as one ONNX file (+ JSON sidecar, reference, MJCF)")
@@ -590,6 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_export_parsers(sub, bench)
     _add_baseline_parsers(sub, bench)
     _add_learning_parser(bench)
+    _add_experiment_parser(sub)
     return p
 
 

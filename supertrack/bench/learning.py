@@ -53,17 +53,18 @@ def summarise(curves: dict[str, list[dict]], step_min: float) -> list[dict]:
     for curve in curves.values():
         for p in curve:
             by_time.setdefault(round(p["minutes"] / step_min) * step_min, []).append(p)
-    out = []
-    for t in sorted(by_time):
-        pts = by_time[t]
-        row: dict = {"minutes": t, "seeds": len(pts)}
-        for k in (*HIGHER_IS_BETTER, *LOWER_IS_BETTER):
-            vals = [p[k] for p in pts if p[k] is not None]
-            if vals:
-                row[f"{k}_median"] = statistics.median(vals)
-                row[f"{k}_worst"] = min(vals) if k in HIGHER_IS_BETTER else max(vals)
-        out.append(row)
-    return out
+    return [{"minutes": t, **median_and_worst(by_time[t])} for t in sorted(by_time)]
+
+
+def median_and_worst(points: list[dict]) -> dict:
+    """``seeds`` and, for each figure, its median and worst over ``points`` (one a seed)."""
+    row: dict = {"seeds": len(points)}
+    for k in (*HIGHER_IS_BETTER, *LOWER_IS_BETTER):
+        vals = [p[k] for p in points if p[k] is not None]
+        if vals:
+            row[f"{k}_median"] = statistics.median(vals)
+            row[f"{k}_worst"] = min(vals) if k in HIGHER_IS_BETTER else max(vals)
+    return row
 
 
 def _trained_minutes(run: Path, wanted: config.TrainConfig) -> float | None:

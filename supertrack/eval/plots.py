@@ -131,6 +131,32 @@ def plot_learning(curves: dict[str, list[dict]], path: str | Path, title: str) -
     return Path(path)
 
 
+def plot_experiment(summaries: dict[str, list[dict]], path: str | Path, title: str, claim: str) -> Path:
+    """An experiment's variants against training minutes: each variant's median over seeds of the
+    normalised episode length (solid; its worst seed dashed when there are several) and of the
+    joint rotation error below; the paper's claim under the title."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    for i, (label, rows) in enumerate(summaries.items()):
+        color, t = f"C{i}", [r["minutes"] for r in rows]
+        top.plot(t, [r.get("normalized_episode_length_median") for r in rows], "o-", color=color, label=label)
+        if any(r["seeds"] > 1 for r in rows):
+            top.plot(t, [r.get("normalized_episode_length_worst") for r in rows], "--", color=color, alpha=0.6,
+                     label=f"{label}, worst seed")
+        bottom.plot(t, [r.get("rot_err_rad_median") for r in rows], "o-", color=color, label=label)
+    top.set_ylabel("episode length (eval, median)")
+    top.set_ylim(-0.02, 1.02)
+    top.grid(alpha=0.3)
+    top.legend(fontsize=7, ncol=2)
+    top.set_title(f"{title}\npaper: {claim}", fontsize=8)
+    bottom.set_ylabel("joint rotation error (rad)")
+    bottom.set_xlabel("training minutes (wall-clock, compile included)")
+    bottom.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def plot_per_clip(result: dict, path: str | Path, title: str) -> Path:
     """Bars per clip of an ``evaluate_per_clip`` result: normalised episode length, S(10 s) and
     S(60 s) (those within its horizon), with the weighted overall figures as the last group."""

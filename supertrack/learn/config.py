@@ -25,6 +25,7 @@ class WorldModelConfig:
     beta1: float = 0.9
     beta2: float = 0.999
     updates: int = 1  # world-model steps (each on a fresh batch) per training iteration
+    predicts: str = "acceleration"  # or "velocity": the next velocities, integrated the same way (§6)
 
 
 @dataclass
@@ -50,6 +51,26 @@ class PolicyConfig:
 
 
 @dataclass
+class LossScale:
+    """A multiplier of each loss term's calibrated weight (1: as calibrated), e.g. ``--set
+    loss_scale.lvel=5`` (the paper's Fig. 9 run): the world model's ``pos vel rot ang`` and the
+    policy's ``lpos lvel lrot lang hei up`` and regularisers ``lreg sreg``."""
+
+    pos: float = 1.0
+    vel: float = 1.0
+    rot: float = 1.0
+    ang: float = 1.0
+    lpos: float = 1.0
+    lvel: float = 1.0
+    lrot: float = 1.0
+    lang: float = 1.0
+    hei: float = 1.0
+    up: float = 1.0
+    lreg: float = 1.0
+    sreg: float = 1.0
+
+
+@dataclass
 class TrainConfig:
     """Everything a run needs; ``preset`` names where the defaults came from."""
 
@@ -63,6 +84,7 @@ class TrainConfig:
     # (model-free); "first_batch" from the networks' own first losses (the world model one step
     # old). Regularisers at noise size in both.
     loss_weights: str = "reference"
+    loss_scale: LossScale = field(default_factory=LossScale)
     buffer_frames: int = 150_000  # cyclic buffer capacity (Table 1; the cpu preset sizes it to its sample rate)
     min_buffer_frames: int = 2_000  # gather this much before the first update
     policy_lag: int = 1  # the gym's policy is refreshed every N updates (so at most N updates old)

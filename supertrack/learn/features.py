@@ -73,6 +73,15 @@ def local_accelerations(x: BodyState, x_next: BodyState, dt: float) -> Tensor:
     return torch.cat((acc.reshape(*lead, -1), ang_acc.reshape(*lead, -1)), dim=-1)
 
 
+def local_next_velocities(x: BodyState, x_next: BodyState) -> Tensor:
+    """A velocity world model's targets: ``[..., 6 B]`` linear then angular velocities of ``x_next``
+    in the root frame of ``x``."""
+    root_rot = x.rot[..., :1, :].expand_as(x.rot)
+    vel, ang = quat_rotate_inv(root_rot, x_next.vel), quat_rotate_inv(root_rot, x_next.ang)
+    lead = vel.shape[:-2]
+    return torch.cat((vel.reshape(*lead, -1), ang.reshape(*lead, -1)), dim=-1)
+
+
 class Normalizer(nn.Module):
     """Fixed mean and std per feature (buffers, saved with the model). ``x -> (x - mean) / std``."""
 
@@ -106,6 +115,7 @@ class FeatureStats:
     state: Normalizer  # Local(X), [16 B + 3]
     target: Normalizer  # PD targets, [9 J]
     accel: Normalizer  # world model output, [6 B]
+    vel: Normalizer  # a velocity world model's output (world_model.predicts=velocity), [6 B]
 
 
 def fit_stats(reference: Reference, character: Character) -> FeatureStats:
@@ -121,7 +131,9 @@ def fit_stats(reference: Reference, character: Character) -> FeatureStats:
     same[ends[ends < reference.num_frames - 1]] = False
     prev = nxt - 1
     acc = local_accelerations(k[prev[same]], k[nxt[same]], 1.0 / reference.fps)
+    vel = local_next_velocities(k[prev[same]], k[nxt[same]])
     if acc.shape[0] == 0:
-        acc = torch.zeros(1, 6 * character.num_bodies)
-    return FeatureStats(Normalizer.fit(feats), Normalizer.fit(targets), Normalizer.fit(acc, min_std=0.5))
+        acc = vel = torch.zeros(1, 6 * character.num_bodies)
+    return FeatureStats(Normalizer.fit(feats), Normalizer.fit(targets), Normalizer.fit(acc, min_std=0.5),
+                        Normalizer.fit(vel))
 

@@ -42,8 +42,10 @@ class LossWeights:
             self.weights[k] = base * self.reg_scale if k in REG_TERMS else base
         self.calibrated = True
 
-    def total(self, terms: dict[str, Tensor]) -> Tensor:
-        return sum(self.weights.get(k, 1.0) * v for k, v in terms.items())
+    def total(self, terms: dict[str, Tensor], scale: dict[str, float] | None = None) -> Tensor:
+        """The weighted sum of ``terms``, each weight times its ``scale`` (default 1)."""
+        scale = scale or {}
+        return sum(self.weights.get(k, 1.0) * scale.get(k, 1.0) * v for k, v in terms.items())
 
 
 def constant_velocity_frame(model: WorldModel, x: BodyState, t_rot: Tensor, t_vel: Tensor, dt: float) -> BodyState:

@@ -42,31 +42,57 @@ def integrate(x: BodyState, acc: Tensor, ang_acc: Tensor, dt: float) -> BodyStat
     return BodyState(pos, vel, rot, ang)
 
 
-class WorldModel(nn.Module):
-    """Predicts per-body accelerations in the root frame from ``[Local(P), T]``."""
+def integrate_velocities(x: BodyState, vel: Tensor, ang: Tensor, dt: float) -> BodyState:
+    """The step of a velocity world model: the next velocities given, positions and rotations
+    integrated with them as in :func:`integrate` (which is this with ``vel = x.vel + dt acc``).
 
-    def __init__(self, bodies: int, joints: int, cfg: NetConfig, stats: FeatureStats):
+    ``vel``, ``ang``: world-frame ``[..., B, 3]``.
+    """
+    pos = x.pos + dt * vel
+    rot = quat_normalize(quat_mul(quat_exp(0.5 * dt * ang), x.rot))
+    return BodyState(pos, vel, rot, ang)
+
+
+PREDICTS = ("acceleration", "velocity")  # what the world model's network outputs
+
+
+class WorldModel(nn.Module):
+    """Predicts per-body accelerations (or, with ``predicts="velocity"``, the next velocities: the
+    paper's §6 comparison) in the root frame from ``[Local(P), T]``."""
+
+    def __init__(self, bodies: int, joints: int, cfg: NetConfig, stats: FeatureStats,
+                 predicts: str = "acceleration"):
         super().__init__()
+        if predicts not in PREDICTS:
+            raise ValueError(f"predicts={predicts!r}: one of {list(PREDICTS)}")
         self.bodies = bodies
+        self.predicts = predicts
         self.state_norm = stats.state
         self.target_norm = stats.target
-        self.accel_norm = stats.accel
+        if predicts == "acceleration":
+            self.accel_norm = stats.accel
+        else:
+            self.vel_norm = stats.vel
         self.net = mlp(16 * bodies + 3 + 9 * joints, 6 * bodies, cfg)
 
     def forward(self, x: BodyState, target_rot: Tensor, target_vel: Tensor) -> tuple[Tensor, Tensor]:
-        """World-frame accelerations ``(acc, ang_acc)``, each ``[..., B, 3]``."""
+        """World-frame accelerations ``(acc, ang_acc)`` (velocity model: next velocities ``(vel, ang)``),
+        each ``[..., B, 3]``."""
         inp = torch.cat((self.state_norm(local(x).flat()),
                          self.target_norm(target_features(target_rot, target_vel))), dim=-1)
-        out = self.accel_norm.inverse(self.net(inp))  # [..., 6 B], root frame
+        norm = self.accel_norm if self.predicts == "acceleration" else self.vel_norm
+        out = norm.inverse(self.net(inp))  # [..., 6 B], root frame
         lead = out.shape[:-1]
         out = out.reshape(*lead, 2, self.bodies, 3)
         root_rot = x.rot[..., :1, :].expand(*lead, self.bodies, 4)
         return quat_rotate(root_rot, out[..., 0, :, :]), quat_rotate(root_rot, out[..., 1, :, :])
 
     def step(self, x: BodyState, target_rot: Tensor, target_vel: Tensor, dt: float) -> BodyState:
-        """The next state: predict accelerations and integrate."""
-        acc, ang_acc = self(x, target_rot, target_vel)
-        return integrate(x, acc, ang_acc, dt)
+        """The next state: predict accelerations (or velocities) and integrate."""
+        lin, ang = self(x, target_rot, target_vel)
+        if self.predicts == "acceleration":
+            return integrate(x, lin, ang, dt)
+        return integrate_velocities(x, lin, ang, dt)
 
 
 class Policy(nn.Module):

@@ -12,7 +12,7 @@ import math
 import resource
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -40,7 +40,7 @@ from supertrack.learn.losses import (
     world_model_reference_terms,
     world_terms,
 )
-from supertrack.learn.networks import Policy, WorldModel
+from supertrack.learn.networks import PREDICTS, Policy, WorldModel
 from supertrack.learn.optim import OPTIMIZERS, make_optimizer, step_factor
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
@@ -59,7 +59,7 @@ class Models:
 
 def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) -> Models:
     b, j = character.num_bodies, character.num_joints
-    wm = WorldModel(b, j, cfg.world_model.net, stats)
+    wm = WorldModel(b, j, cfg.world_model.net, stats, cfg.world_model.predicts)
     pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha,
                  init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute")
     return Models(wm, pol)
@@ -67,13 +67,16 @@ def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) ->
 
 def empty_stats(character: Character) -> FeatureStats:
     b, j = character.num_bodies, character.num_joints
-    return FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer.empty(6 * b))
+    return FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer.empty(6 * b),
+                        Normalizer.empty(6 * b))
 
 
 def check_config(cfg: TrainConfig) -> None:
     """Refuse settings with no meaning, in one line naming the setting."""
     if cfg.loss_weights not in LOSS_WEIGHTS:
         raise SupertrackError(f"loss_weights={cfg.loss_weights!r}: one of {list(LOSS_WEIGHTS)}")
+    if cfg.world_model.predicts not in PREDICTS:
+        raise SupertrackError(f"world_model.predicts={cfg.world_model.predicts!r}: one of {list(PREDICTS)}")
     for name, c in (("world_model", cfg.world_model), ("policy", cfg.policy)):
         if c.optimizer not in OPTIMIZERS:
             raise SupertrackError(f"{name}.optimizer={c.optimizer!r}: one of {list(OPTIMIZERS)}")
@@ -238,7 +241,7 @@ class Trainer:
     def _apply(self, opt, params, weights: LossWeights, terms: dict, clip: float) -> float | None:
         """One optimiser step on the weighted terms; returns the gradient norm before clipping, or
         None (and no step) if the loss is not finite."""
-        total = weights.total(terms)
+        total = weights.total(terms, asdict(self.cfg.loss_scale))
         opt.zero_grad(set_to_none=True)
         if not torch.isfinite(total):
             return None

@@ -16,6 +16,7 @@ from supertrack.learn.features import (
     fit_stats,
     local,
     local_accelerations,
+    local_next_velocities,
     target_features,
 )
 from supertrack.math.quat import quat_from_axis_angle, quat_mul, quat_rotate, two_axis
@@ -130,17 +131,21 @@ def test_normalizer_round_trip_and_min_std():
 
 
 def test_fit_stats_dimensions_on_the_synthetic_character():
-    """fit_stats gives state [16 B + 3], target [9 J] and accel [6 B] normalisers, finite, stds clamped."""
+    """fit_stats gives state [16 B + 3], target [9 J], accel [6 B] and (next-)velocity [6 B] normalisers, finite,
+    stds clamped; the velocity one is the mean of the next frames' velocities in the root frame."""
     clip = synthetic_clip()
     character = build_from_skeleton(clip.skeleton, "syn", [clip])
     ref = build_reference([clip], character)
     b, j = character.num_bodies, character.num_joints
     stats = fit_stats(ref, character)
     for norm, dim, min_std in ((stats.state, 16 * b + 3, 0.05), (stats.target, 9 * j, 0.05),
-                               (stats.accel, 6 * b, 0.5)):
+                               (stats.accel, 6 * b, 0.5), (stats.vel, 6 * b, 0.05)):
         assert norm.mean.shape == (dim,) and norm.std.shape == (dim,)
         assert torch.isfinite(norm.mean).all() and torch.isfinite(norm.std).all()
         assert float(norm.std.min()) >= min_std - 1e-7
+    k = ref.state
+    want = local_next_velocities(k[torch.arange(ref.num_frames - 1)], k[torch.arange(1, ref.num_frames)]).mean(0)
+    assert torch.allclose(stats.vel.mean, want, atol=1e-5)
     # The root's own local position never varies: mean 0, std clamped to the floor.
     assert torch.allclose(stats.state.mean[:3], torch.zeros(3), atol=1e-6)
     assert torch.allclose(stats.state.std[:3], torch.full((3,), 0.05))

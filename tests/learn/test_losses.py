@@ -123,6 +123,9 @@ def test_loss_weights_calibrate_terms_to_one_and_regularisers_to_a_hundredth():
     for k, v in terms.items():
         assert w.weights[k] * float(v) == pytest.approx(0.01 if k in REG_TERMS else 1.0)
     assert float(w.total(terms)) == pytest.approx(2.02)
+    # loss_scale multiplies a term's calibrated weight: lvel x5 adds 4 of its calibrated 1; an unnamed term stays.
+    assert float(w.total(terms, {"lvel": 5.0})) == pytest.approx(6.02)
+    assert float(w.total(terms, {"lvel": 5.0, "lreg": 0.0})) == pytest.approx(6.01)
     # A zero term does not give an infinite weight.
     w2 = LossWeights()
     w2.calibrate({"pos": torch.tensor(0.0)})

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from supertrack.learn.features import FeatureStats, Normalizer
-from supertrack.learn.networks import NetConfig, Policy, WorldModel, integrate, mlp
+from supertrack.learn.networks import NetConfig, Policy, WorldModel, integrate, integrate_velocities, mlp
 from supertrack.math.quat import quat_identity, quat_rotate
 from supertrack.math.targets import ALPHA, pd_targets
 from supertrack.state import BodyState
@@ -76,7 +76,8 @@ def test_world_model_outputs_root_frame_accelerations_rotated_to_world():
     b, j, n = 2, 1, 4
     mean = torch.arange(6 * b, dtype=torch.float32) * 0.1
     std = torch.full((6 * b,), 2.0)
-    stats = FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer(mean, std))
+    stats = FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer(mean, std),
+                         Normalizer.empty(6 * b))
     wm = WorldModel(b, j, NetConfig(2, 32), stats)
     fixed_output(wm.net, torch.ones(6 * b))
     x = state(n, b, YAW90)
@@ -95,6 +96,49 @@ def test_world_model_outputs_root_frame_accelerations_rotated_to_world():
     assert acc2.shape == (3, n, b, 3)
     y = wm.step(x, quat_identity((n, j)), torch.zeros(n, j, 3), 0.1)
     assert torch.allclose(y.vel, 0.1 * acc, atol=1e-6)
+
+
+def test_integrate_velocities_worked_case_and_equivalence():
+    """v' given, x' = x + dt v', q' = exp(dt/2 w') q (w' = (0, 0, pi), dt = 0.5: a quarter turn about z); the
+    same as integrate with a = (v' - v) / dt."""
+    dt = 0.5
+    x = BodyState(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0]]), quat_identity((1,)),
+                  torch.tensor([[0.0, 0.0, 0.3]]))
+    vel, ang = torch.tensor([[0.0, 1.0, 1.0]]), torch.tensor([[0.0, 0.0, math.pi]])
+    y = integrate_velocities(x, vel, ang, dt)
+    assert torch.equal(y.vel, vel) and torch.equal(y.ang, ang)
+    assert torch.allclose(y.pos, torch.tensor([[1.0, 0.5, 0.5]]))
+    assert torch.allclose(y.rot, YAW90[None], atol=1e-6)
+    z = integrate(x, (vel - x.vel) / dt, (ang - x.ang) / dt, dt)
+    for name in ("pos", "vel", "rot", "ang"):
+        assert torch.allclose(getattr(y, name), getattr(z, name), atol=1e-6), name
+
+
+def test_velocity_world_model_outputs_next_velocities():
+    """world_model.predicts=velocity: the net's fixed output c gives next velocities c std + mean (its own
+    normaliser, from the kinematic next-frame velocities) in the root frame, rotated to world space, and
+    step() moves the bodies with them; an unknown kind is refused."""
+    b, j, n = 2, 1, 4
+    mean = torch.arange(6 * b, dtype=torch.float32) * 0.1
+    std = torch.full((6 * b,), 2.0)
+    stats = FeatureStats(Normalizer.empty(16 * b + 3), Normalizer.empty(9 * j), Normalizer.empty(6 * b),
+                         Normalizer(mean, std))
+    wm = WorldModel(b, j, NetConfig(2, 32), stats, predicts="velocity")
+    assert "vel_norm.mean" in wm.state_dict() and "accel_norm.mean" not in wm.state_dict()
+    fixed_output(wm.net, torch.ones(6 * b))
+    x = state(n, b, YAW90)
+    local = (1.0 * std + mean).reshape(2, b, 3)
+    world = torch.stack((-local[..., 1], local[..., 0], local[..., 2]), dim=-1)  # yaw 90: (x, y, z) -> (-y, x, z)
+    y = wm.step(x, quat_identity((n, j)), torch.zeros(n, j, 3), 0.1)
+    assert torch.allclose(y.vel, world[0].expand(n, b, 3), atol=1e-5)
+    assert torch.allclose(y.ang, world[1].expand(n, b, 3), atol=1e-5)
+    assert torch.allclose(y.pos, x.pos + 0.1 * y.vel, atol=1e-6)
+    try:
+        WorldModel(b, j, NetConfig(2, 32), stats, predicts="position")
+    except ValueError as e:
+        assert "one of ['acceleration', 'velocity']" in str(e)
+    else:
+        raise AssertionError("predicts='position' was accepted")
 
 
 def test_policy_masks_hinge_offsets_onto_their_axis():

@@ -78,11 +78,17 @@ def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
 
-def test_world_model_and_policy_losses_fall(character: Character, reference: Reference, tmp_path: Path):
+@pytest.mark.parametrize("predicts", ["acceleration", "velocity"])
+def test_world_model_and_policy_losses_fall(character: Character, reference: Reference, tmp_path: Path,
+                                            predicts: str):
     """Over 200 iterations on zero-policy data the world-model position loss and the policy's local position loss
     both fall: the mean of the last 20 iterations is below that of the first 20 (the policy's loss is noisy from
-    one iteration to the next, so fewer iterations or a shorter mean make this a coin toss)."""
-    tr = make_trainer(character, reference, tmp_path)
+    one iteration to the next, so fewer iterations or a shorter mean make this a coin toss). For the paper's
+    world model of accelerations and for one of next velocities (world_model.predicts)."""
+    cfg = tiny_config()
+    cfg.world_model.predicts = predicts
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    assert tr.models.world_model.predicts == predicts
     try:
         fill(tr)
         rows = train(tr, 200)
@@ -468,7 +474,7 @@ def test_a_short_training_run_learns_to_track_better_than_plain_pd(character: Ch
 
 def test_first_batch_loss_weights_and_bad_settings(character: Character, reference: Reference, tmp_path: Path):
     """loss_weights=first_batch weighs each main term 1 on the networks' first losses (regularisers still at noise
-    size); an unknown loss_weights, optimizer or EMA decay is one clear error."""
+    size); an unknown loss_weights, optimizer, EMA decay, world-model output or target kind is one clear error."""
     cfg = tiny_config()
     cfg.loss_weights = "first_batch"
     tr = make_trainer(character, reference, tmp_path, cfg=cfg)
@@ -481,7 +487,9 @@ def test_first_batch_loss_weights_and_bad_settings(character: Character, referen
         assert w.weights[key.split("/")[1]] * rows[0][key] == pytest.approx(1.0, rel=1e-5)
     assert tr.pol_weights.weights["lreg"] == pytest.approx(0.01 / 0.03)
     for key, value, match in (("loss_weights", "last", "loss_weights"), ("policy.optimizer", "sgd", "optimizer"),
-                              ("policy.ema", "1.5", "ema")):
+                              ("policy.ema", "1.5", "ema"),
+                              ("world_model.predicts", "position", r"world_model.predicts='position': one of"),
+                              ("gym.targets", "relative", r"gym.targets='relative': one of")):
         bad = tiny_config()
         apply_overrides(bad, [f"{key}={value}"])
         with pytest.raises(SupertrackError, match=match):
@@ -556,3 +564,23 @@ def test_absolute_targets_reach_the_policy_and_train(character: Character, refer
     assert all(math.isfinite(rows[-1][k]) for k in ("world_model/pos", "policy/lpos"))
     assert tr.collector.policy.absolute
     assert build_models(load_yaml(tmp_path / "config.yaml"), character, empty_stats(character)).policy.absolute
+
+
+def test_loss_scale_multiplies_the_terms_in_the_step(character: Character, reference: Reference, tmp_path: Path):
+    """loss_scale (--set loss_scale.lvel=5) reaches the optimiser step: with every policy term scaled to 0 the
+    policy's weights do not move while the world model's do (and the logged terms stay the raw ones)."""
+    cfg = tiny_config()
+    for name in ("lpos", "lvel", "lrot", "lang", "hei", "up", "lreg", "sreg"):
+        setattr(cfg.loss_scale, name, 0.0)
+    apply_overrides(cfg, ["loss_scale.pos=2"])
+    assert cfg.loss_scale.pos == 2.0
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        pol, wm = snapshot(tr.models.policy), snapshot(tr.models.world_model)
+        rows = train(tr, 3)
+    finally:
+        close(tr)
+    assert all(torch.equal(v, tr.models.policy.state_dict()[k]) for k, v in pol.items())
+    assert not all(torch.equal(v, tr.models.world_model.state_dict()[k]) for k, v in wm.items())
+    assert rows[-1]["policy/lpos"] > 0

@@ -1,0 +1,116 @@
+"""The paper's experiments (§5, §6) at this machine's scale: ``supertrack experiment NAME``.
+
+An experiment is a few variants of one training, each a list of ``--set`` settings, run with
+:func:`supertrack.bench.learning.bench_learning` (the real ``train`` and ``eval``, several seeds,
+snapshots evaluated) into ``<out>/<variant>/``; then ``NAME.json`` (each variant's curve and final
+figures, median and worst over seeds, beside the paper's claim) and ``NAME.png`` (the variants'
+median curves, the worst seed dashed). A variant already run is not run again (bench learning
+reuses its folder), so an interrupted experiment picks up where it stopped.
+
+The defaults (clip, minutes, seeds) keep each experiment inside an hour on a 2-core machine: one
+seed of 7.5-10 minutes a variant, on walk, where the ``cpu`` preset tracks within 5 minutes. The
+paper's runs are hours on a GPU; its claims are about the shape of the curves, which is what these
+compare. Nothing here tunes a variant until it agrees.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from supertrack.bench.learning import bench_learning, median_and_worst
+from supertrack.bench.machine import machine_info
+from supertrack.errors import SupertrackError
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One arm of an experiment: a label and the ``--set`` settings that make it."""
+
+    label: str
+    sets: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """Variants of one training, the defaults that fit an hour here, and what the paper says."""
+
+    name: str
+    variants: tuple[Variant, ...]
+    claim: str  # the paper's result, one sentence, with its figure
+    data: str = "deepmimic:walk"
+    minutes: float = 10.0
+    seeds: int = 1
+    snapshot_minutes: float = 2.5
+
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    Experiment("policy-lag", (Variant("lag 1", ("policy_lag=1",)), Variant("lag 15", ("policy_lag=15",)),
+                              Variant("lag 100", ("policy_lag=100",))),
+               "Fig. 11: SuperTrack learns as fast with the gym's policy 15 or 100 updates old as with 1."),
+    Experiment("episode-drop", (Variant("keep 100%", ("keep_fraction=1.0",)),
+                                Variant("keep 30%", ("keep_fraction=0.3",))),
+               "Fig. 11: keeping 30% of the gathered episodes barely slows SuperTrack (PPO learns 2x slower)."),
+    Experiment("seeds", (Variant("cpu preset"),),
+               "Fig. 9: training is stable across seeds.", seeds=3, minutes=7.5),
+    Experiment("loss-scale", (Variant("as calibrated"), Variant("w_lvel x5", ("loss_scale.lvel=5",))),
+               "Fig. 9: a local-velocity weight 5x larger still trains stably (the weights are not fragile).",
+               minutes=7.5),
+    Experiment("targets", (Variant("offsets", ("gym.targets=offset",)),
+                           Variant("absolute", ("gym.targets=absolute",))),
+               "Fig. 14: offsets from the mocap learn much faster than absolute PD targets."),
+    Experiment("world-model", (Variant("accelerations", ("world_model.predicts=acceleration",)),
+                               Variant("velocities", ("world_model.predicts=velocity",))),
+               "Fig. 14: a world model of accelerations trains a better policy than one of velocities."),
+    Experiment("windows", tuple(Variant(f"window {w}", (f"policy.window={w}",)) for w in (8, 16, 32, 64)),
+               "Fig. 15: policy windows of 16 and 32 train well; 64 is unstable.", minutes=7.5),
+    Experiment("target-velocity", (Variant("with", ("gym.target_velocity=true",)),
+                                   Variant("without", ("gym.target_velocity=false",))),
+               "§5.1 (the simulators): SuperTrack also learns where PD has no target velocity term "
+               "(the Havok/Bullet case)."),
+)}
+
+
+def _folder(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")
+
+
+def run_experiment(name: str, out: str | Path, minutes: float | None = None, seeds: int | None = None,
+                   data: str | None = None, episodes: int = 32, progress=print) -> dict:
+    """Run experiment ``name`` (see :data:`EXPERIMENTS`) into ``out``; returns what ``NAME.json`` holds."""
+    if name not in EXPERIMENTS:
+        raise SupertrackError(f"unknown experiment {name!r}; known: {list(EXPERIMENTS)}")
+    exp = EXPERIMENTS[name]
+    minutes = exp.minutes if minutes is None else minutes
+    seeds = exp.seeds if seeds is None else seeds
+    data = data or exp.data
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for i, v in enumerate(exp.variants):
+        progress(f"[{name}] variant {i + 1} of {len(exp.variants)}: {v.label} ({' '.join(v.sets) or 'defaults'}), "
+                 f"{seeds} seed(s) x {minutes:g} min on {data}")
+        res = bench_learning(data, minutes, seeds, out / _folder(v.label), list(v.sets),
+                             snapshot_minutes=min(exp.snapshot_minutes, minutes), episodes=episodes,
+                             progress=progress)
+        finals = {seed: s["final"] for seed, s in res["per_seed"].items()}  # each seed's last checkpoint
+        results[v.label] = {
+            "sets": list(v.sets), "folder": str(out / _folder(v.label)), "summary": res["summary"],
+            "final": median_and_worst(list(finals.values())),
+            "minutes_to_0.5_median": res["minutes_to_0.5_median"],
+            "minutes_to_0.95_median": res["minutes_to_0.95_median"],
+            "iterations": [s["iterations"] for s in res["per_seed"].values()],
+            "final_per_seed": finals,
+        }
+    from supertrack.eval.plots import plot_experiment
+
+    png = plot_experiment({label: r["summary"] for label, r in results.items()}, out / f"{name}.png",
+                          f"experiment {name}: {data}, {seeds} seed(s) x {minutes:g} min a variant", exp.claim)
+    result = {"experiment": name, "claim": exp.claim, "data": data, "minutes": minutes, "seeds": seeds,
+              "eval": {"episodes": episodes, "max_seconds": 60.0, "deterministic": True},
+              "variants": results, "png": str(png), **machine_info(os.cpu_count() or 1)}
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1))
+    return result

@@ -1,0 +1,66 @@
+"""`supertrack experiment NAME`'s orchestration with stand-in processes: each variant one bench learning with its
+settings, the JSON and the plot, resumption, bad names."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from test_learning import FakeProcess
+
+from supertrack.bench import experiment as xp
+from supertrack.bench import learning as bl
+from supertrack.errors import SupertrackError
+from supertrack.learn.config import apply_overrides, preset
+
+
+@pytest.fixture
+def calls(monkeypatch: pytest.MonkeyPatch) -> list[list[str]]:
+    seen: list[list[str]] = []
+    monkeypatch.setattr(bl, "_start", lambda cmd: FakeProcess(cmd, seen))
+    return seen
+
+
+def test_each_variant_trains_with_its_settings(calls: list[list[str]], tmp_path: Path):
+    """policy-lag: three variants, each its own folder and `train --set policy_lag=N`, one seed of the minutes
+    asked; the JSON holds every variant's summary and the paper's claim, and the plot is written."""
+    result = xp.run_experiment("policy-lag", tmp_path, minutes=2, progress=lambda m: None)
+    trains = [c for c in calls if c[3] == "train"]
+    assert len(trains) == 3
+    for c, lag in zip(trains, (1, 15, 100), strict=True):
+        assert f"policy_lag={lag}" in c and c[c.index("--minutes") + 1] == "2" and c[c.index("--seed") + 1] == "0"
+        assert c[c.index("--out") + 1] == str(tmp_path / f"lag_{lag}" / "seed0")
+    assert list(result["variants"]) == ["lag 1", "lag 15", "lag 100"]
+    v = result["variants"]["lag 15"]
+    assert v["sets"] == ["policy_lag=15"] and v["final"]["normalized_episode_length_median"] == pytest.approx(120.5 / 60 / 4)
+    assert "Fig. 11" in result["claim"] and result["seeds"] == 1 and result["minutes"] == 2
+    assert json.loads((tmp_path / "policy-lag.json").read_text())["experiment"] == "policy-lag"
+    assert (tmp_path / "policy-lag.png").stat().st_size > 0
+    calls.clear()
+    xp.run_experiment("policy-lag", tmp_path, minutes=2, progress=lambda m: None)
+    assert calls == []  # every variant already there: nothing trained or evaluated again
+
+
+def test_every_experiments_settings_are_real_settings():
+    """Each variant's --set items apply to the cpu preset (a typo would only fail an hour into a run)."""
+    for exp in xp.EXPERIMENTS.values():
+        assert exp.variants and exp.claim
+        for v in exp.variants:
+            apply_overrides(preset("cpu"), list(v.sets))
+
+
+def test_an_unknown_experiment_lists_the_known(tmp_path: Path):
+    with pytest.raises(SupertrackError, match=r"unknown experiment 'lag'; known: \['policy-lag'"):
+        xp.run_experiment("lag", tmp_path)
+
+
+def test_the_command_prints_each_variant_and_the_json(calls: list[list[str]], tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]):
+    from supertrack.cli import main
+
+    assert main(["experiment", "targets", "--minutes", "2", "--out", str(tmp_path), "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert any(line.startswith("  offsets: final episode length 0.502") for line in out)
+    assert any(line.startswith("  absolute: final episode length") for line in out)
+    assert json.loads(out[-1])["variants"]["absolute"]["sets"] == ["gym.targets=absolute"]
