@@ -166,8 +166,17 @@ def cmd_train(args: argparse.Namespace) -> None:
     from supertrack.learn.config import fresh, load_yaml
     from supertrack.learn.trainer import Trainer
 
-    out, cfg, char, ref = _prepare_run(args, load_yaml, lambda: fresh(args.preset or "cpu", args.data or DEFAULT_DATA,
-                                                                      args.seed or 0, args.characters))
+    def new_run():
+        cfg = fresh(args.preset or "cpu", args.data or DEFAULT_DATA, args.seed or 0, args.characters)
+        if args.init_from:
+            cfg.init_from = str(Path(args.init_from).resolve())
+        if args.freeze:
+            cfg.freeze = args.freeze
+        return cfg
+
+    if args.resume and (args.init_from or args.freeze):
+        raise SupertrackError("--resume continues a run from its own checkpoint: --init-from and --freeze start one")
+    out, cfg, char, ref = _prepare_run(args, load_yaml, new_run)
     print(f"train: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
           f"{cfg.gym.characters} characters; run folder {out}", flush=True)
     trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
@@ -284,7 +293,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     if os.path.exists(os.path.join(out, "checkpoint.pt")):
         raise SupertrackError(f"{out} already holds a run: remove it or pass --out")
     cmd_train(argparse.Namespace(data=args.data, preset="cpu", minutes=args.minutes, iterations=None, out=out,
-                                 resume=False, seed=0, characters=None, set=None, json=False))
+                                 resume=False, seed=0, characters=None, set=None, json=False, init_from=None,
+                                 freeze=None))
     print("\nevaluating the trained policy (32 episodes, 10 s each at most):", flush=True)
     cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="trained", seed=0,
                                 per_clip=False, no_plots=False, json=False))
@@ -579,6 +589,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=None, help="random seed (default 0; not with --resume)")
     tr.add_argument("--characters", type=int, default=None,
                     help="gym characters (default: the preset's; not with --resume)")
+    tr.add_argument("--init-from", default=None, metavar="RUN",
+                    help="start the networks from a trained run of the same character (transfer; --set "
+                         "init_parts=world_model|policy for one of them)")
+    tr.add_argument("--freeze", default=None, choices=["none", "policy-body"],
+                    help="policy-body: train only the policy's last layer (fine-tuning with --init-from)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a setting, e.g. --set policy.lr=1e-4 --set keep_fraction=0.5 --set policy_lag=8")
     tr.add_argument("--json", action="store_true", help="print a JSON object as the last line")

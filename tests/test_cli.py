@@ -9,6 +9,7 @@ import pytest
 from conftest import chain_bvh_text
 
 from supertrack.cli import main
+from supertrack.learn.config import load_yaml
 
 
 def bvh_text(frames: int = 11, frame_time: float = 1.0 / 30.0, values: list[str] | None = None,
@@ -189,7 +190,14 @@ def test_resume_refuses_what_the_run_fixed_and_new_network_sizes(tmp_path: Path,
     line = expect_error(capsys, ["train", "--resume", "--out", str(run), "--iterations", "1", "--set",
                                  "policy.net.units=64"])
     assert "a resumed run keeps its network sizes" in line and "policy 3 x 32" in line
+    line = expect_error(capsys, ["train", "--resume", "--out", str(run), "--iterations", "1", "--init-from", str(run)])
+    assert "--init-from and --freeze start one" in line
     assert main(["train", "--resume", "--out", str(run), "--iterations", "1"]) == 0
+    # A new run started from this one (transfer): its config.yaml says where from and what is frozen.
+    assert main(["train", "--iterations", "1", "--out", str(tmp_path / "tuned"), "--init-from", str(run),
+                 "--freeze", "policy-body", *tiny]) == 0
+    saved = load_yaml(tmp_path / "tuned" / "config.yaml")
+    assert saved.init_from == str(run.resolve()) and saved.freeze == "policy-body"
 
 
 def test_data_tags_name_files_and_folders_after_the_data():

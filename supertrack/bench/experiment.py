@@ -21,7 +21,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from supertrack.bench.learning import bench_learning, median_and_worst
+from supertrack.bench import learning
+from supertrack.bench.compare import _cli, _last_json, _stream
+from supertrack.bench.learning import bench_learning, figures, median_and_worst
 from supertrack.bench.machine import machine_info
 from supertrack.errors import SupertrackError
 
@@ -45,6 +47,10 @@ class Experiment:
     minutes: float = 10.0
     seeds: int = 1
     snapshot_minutes: float = 2.5
+    # Transfer: a base run trained first on ``base_data`` for ``base_minutes`` (seed 0); ``{base}`` in
+    # a variant's settings is its folder, and the base is evaluated on ``data`` as it is (zero-shot).
+    base_data: str | None = None
+    base_minutes: float = 10.0
 
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
@@ -71,11 +77,31 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                                    Variant("without", ("gym.target_velocity=false",))),
                "§5.1 (the simulators): SuperTrack also learns where PD has no target velocity term "
                "(the Havok/Bullet case)."),
+    Experiment("transfer", (Variant("from scratch"),
+                            Variant("fine-tuned", ("init_from={base}", "freeze=policy-body", "policy.lr=1e-4")),
+                            Variant("world model only", ("init_from={base}", "init_parts=world_model",
+                                                         "policy.lr=1e-3", "world_model.lr=1e-3"))),
+               "Fig. 12 (§5.2): a policy trained on walk and run, fine-tuned (all but its last layer frozen), "
+               "tracks unseen stylised walks sooner than one trained from scratch; the world model alone "
+               "transfers too.",
+               data="deepmimic:jog,zombie_walk,stealthy_walk", minutes=5.0, base_data="deepmimic:walk,run"),
 )}
 
 
 def _folder(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")
+
+
+def _zero_shot(run: Path, data: str, episodes: int, cached: Path, progress) -> dict:
+    """``eval RUN --data DATA`` of the run as it is (kept in ``cached``): the figures before any transfer."""
+    if cached.exists():
+        return json.loads(cached.read_text())
+    cmd = _cli("eval", str(run), "--data", data, "--episodes", str(episodes), "--max-seconds", "60", "--no-plots",
+               "--json")
+    progress(f"[zero-shot] {' '.join(cmd[2:])}")
+    res = figures(_last_json(_stream(learning._start(cmd), "[zero-shot]", progress), "zero-shot evaluation"))
+    cached.write_text(json.dumps(res))
+    return res
 
 
 def run_experiment(name: str, out: str | Path, minutes: float | None = None, seeds: int | None = None,
@@ -89,16 +115,25 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
     data = data or exp.data
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    extra, base = {}, None
+    if exp.base_data:
+        progress(f"[{name}] the base run: {exp.base_minutes:g} min on {exp.base_data}")
+        bench_learning(exp.base_data, exp.base_minutes, 1, out / "base", snapshot_minutes=exp.base_minutes,
+                       episodes=episodes, progress=progress)
+        base = out / "base" / "seed0"
+        extra["base"] = {"data": exp.base_data, "minutes": exp.base_minutes, "run": str(base),
+                         "zero_shot": _zero_shot(base, data, episodes, out / "zero_shot.json", progress)}
     results = {}
     for i, v in enumerate(exp.variants):
-        progress(f"[{name}] variant {i + 1} of {len(exp.variants)}: {v.label} ({' '.join(v.sets) or 'defaults'}), "
+        sets = [item.replace("{base}", str(base)) for item in v.sets]
+        progress(f"[{name}] variant {i + 1} of {len(exp.variants)}: {v.label} ({' '.join(sets) or 'defaults'}), "
                  f"{seeds} seed(s) x {minutes:g} min on {data}")
-        res = bench_learning(data, minutes, seeds, out / _folder(v.label), list(v.sets),
+        res = bench_learning(data, minutes, seeds, out / _folder(v.label), sets,
                              snapshot_minutes=min(exp.snapshot_minutes, minutes), episodes=episodes,
                              progress=progress)
         finals = {seed: s["final"] for seed, s in res["per_seed"].items()}  # each seed's last checkpoint
         results[v.label] = {
-            "sets": list(v.sets), "folder": str(out / _folder(v.label)), "summary": res["summary"],
+            "sets": sets, "folder": str(out / _folder(v.label)), "summary": res["summary"],
             "final": median_and_worst(list(finals.values())),
             "minutes_to_0.5_median": res["minutes_to_0.5_median"],
             "minutes_to_0.95_median": res["minutes_to_0.95_median"],
@@ -107,10 +142,12 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
         }
     from supertrack.eval.plots import plot_experiment
 
+    zero = extra["base"]["zero_shot"] if base else None
     png = plot_experiment({label: r["summary"] for label, r in results.items()}, out / f"{name}.png",
-                          f"experiment {name}: {data}, {seeds} seed(s) x {minutes:g} min a variant", exp.claim)
+                          f"experiment {name}: {data}, {seeds} seed(s) x {minutes:g} min a variant", exp.claim,
+                          {f"zero-shot ({exp.base_data}, {exp.base_minutes:g} min)": zero} if zero else None)
     result = {"experiment": name, "claim": exp.claim, "data": data, "minutes": minutes, "seeds": seeds,
               "eval": {"episodes": episodes, "max_seconds": 60.0, "deterministic": True},
-              "variants": results, "png": str(png), **machine_info(os.cpu_count() or 1)}
+              "variants": results, **extra, "png": str(png), **machine_info(os.cpu_count() or 1)}
     (out / f"{name}.json").write_text(json.dumps(result, indent=1))
     return result

@@ -131,11 +131,16 @@ def plot_learning(curves: dict[str, list[dict]], path: str | Path, title: str) -
     return Path(path)
 
 
-def plot_experiment(summaries: dict[str, list[dict]], path: str | Path, title: str, claim: str) -> Path:
+def plot_experiment(summaries: dict[str, list[dict]], path: str | Path, title: str, claim: str,
+                    levels: dict[str, dict] | None = None) -> Path:
     """An experiment's variants against training minutes: each variant's median over seeds of the
     normalised episode length (solid; its worst seed dashed when there are several) and of the
-    joint rotation error below; the paper's claim under the title."""
+    joint rotation error below; the paper's claim under the title. ``levels``: figures drawn as
+    horizontal lines (a zero-shot evaluation)."""
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    for label, f in (levels or {}).items():
+        top.axhline(f["normalized_episode_length"], color="k", linestyle=":", label=label)
+        bottom.axhline(f["rot_err_rad"], color="k", linestyle=":", label=label)
     for i, (label, rows) in enumerate(summaries.items()):
         color, t = f"C{i}", [r["minutes"] for r in rows]
         top.plot(t, [r.get("normalized_episode_length_median") for r in rows], "o-", color=color, label=label)

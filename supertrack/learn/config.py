@@ -101,6 +101,12 @@ class TrainConfig:
     checkpoint_every_s: float = 60.0
     snapshot_every_s: float = 0.0  # keep the networks every N s of the run's wall-clock in snapshots/ (0: off)
     max_bad_steps: int = 20  # consecutive non-finite losses before the run stops
+    # Transfer (§5.2): a run folder (or checkpoint file) whose networks start this run, which of them
+    # ("both", "world_model", "policy"), and what stays frozen ("none", or "policy-body": every
+    # policy layer but the last). The optimisers start afresh; a resumed run keeps its own networks.
+    init_from: str = ""
+    init_parts: str = "both"
+    freeze: str = "none"
 
 
 def preset(name: str) -> TrainConfig:

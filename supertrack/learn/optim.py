@@ -53,23 +53,24 @@ class Optimizers:
 
 
 def make_optimizer(net: nn.Sequential, name: str, lr: float, betas: tuple[float, float]) -> Optimizers:
-    """The optimiser ``name`` (one of :data:`OPTIMIZERS`) over ``net``'s parameters."""
+    """The optimiser ``name`` (one of :data:`OPTIMIZERS`) over ``net``'s trainable parameters (frozen
+    ones, ``requires_grad`` false, are left out; Muon with every hidden matrix frozen is Adam alone)."""
     if name not in OPTIMIZERS:
         raise ValueError(f"unknown optimizer {name!r}; known: {list(OPTIMIZERS)}")
-    params = list(net.parameters())
+    params = [p for p in net.parameters() if p.requires_grad]
     if name == "radam":
         parts = [torch.optim.RAdam(params, lr=lr, betas=betas)]
     elif name == "adam":
         parts = [torch.optim.Adam(params, lr=lr, betas=betas)]
     else:
         linears = [m for m in net if isinstance(m, nn.Linear)]
-        hidden = [m.weight for m in linears[1:-1]]
+        if len(linears) < 3:
+            raise ValueError("muon needs at least two hidden layers (it optimises the hidden matrices)")
+        hidden = [m.weight for m in linears[1:-1] if m.weight.requires_grad]
         ids = {id(p) for p in hidden}
         rest = [p for p in params if id(p) not in ids]
-        if not hidden:
-            raise ValueError("muon needs at least two hidden layers (it optimises the hidden matrices)")
-        parts = [torch.optim.Muon(hidden, lr=lr, weight_decay=0.0, adjust_lr_fn="match_rms_adamw"),
-                 torch.optim.Adam(rest, lr=lr, betas=betas)]
+        parts = ([torch.optim.Muon(hidden, lr=lr, weight_decay=0.0, adjust_lr_fn="match_rms_adamw")] if hidden else [])
+        parts.append(torch.optim.Adam(rest, lr=lr, betas=betas))
     return Optimizers(parts)
 
 

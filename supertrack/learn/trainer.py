@@ -71,6 +71,10 @@ def empty_stats(character: Character) -> FeatureStats:
                         Normalizer.empty(6 * b))
 
 
+INIT_PARTS = {"both": ("world_model", "policy"), "world_model": ("world_model",), "policy": ("policy",)}
+FREEZE = ("none", "policy-body")
+
+
 def check_config(cfg: TrainConfig) -> None:
     """Refuse settings with no meaning, in one line naming the setting."""
     if cfg.loss_weights not in LOSS_WEIGHTS:
@@ -84,6 +88,10 @@ def check_config(cfg: TrainConfig) -> None:
         raise SupertrackError("gym_inline=true needs gym_steps_per_iteration >= 1 (an inline gym cannot free-run)")
     if not 0.0 <= cfg.policy.ema < 1.0:
         raise SupertrackError(f"policy.ema={cfg.policy.ema}: 0 (off) or a decay in (0, 1)")
+    if cfg.init_parts not in INIT_PARTS:
+        raise SupertrackError(f"init_parts={cfg.init_parts!r}: one of {list(INIT_PARTS)}")
+    if cfg.freeze not in FREEZE:
+        raise SupertrackError(f"freeze={cfg.freeze!r}: one of {list(FREEZE)}")
 
 
 class Trainer:
@@ -108,6 +116,11 @@ class Trainer:
         # The networks train on CUDA when there is one; the gym and its copy of the policy stay on the CPU.
         self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.models = build_models(cfg, character, stats)
+        if cfg.init_from and self.state is None:
+            self._init_from(Path(cfg.init_from), cfg.init_parts)
+        if cfg.freeze == "policy-body":  # every policy layer but the last (transfer, §5.2)
+            for m in [m for m in self.models.policy.net if isinstance(m, torch.nn.Linear)][:-1]:
+                m.requires_grad_(False)
         self.models.world_model.to(self.device)
         self.models.policy.to(self.device)
         wc, pc = cfg.world_model, cfg.policy
@@ -133,7 +146,8 @@ class Trainer:
         self._next_snapshot_s = (self.seconds_before // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s \
             if cfg.snapshot_every_s > 0 else 0.0
         self.gym = Gym(character, reference, cfg.gym)
-        self.collector = Collector(self.gym, self.models.policy if self.iteration else None, cfg.policy.sigma,
+        given = self.iteration or (cfg.init_from and "policy" in INIT_PARTS[cfg.init_parts])  # else: the zero policy
+        self.collector = Collector(self.gym, self.models.policy if given else None, cfg.policy.sigma,
                                    cfg.keep_fraction, seed=cfg.seed + 1,
                                    steps_per_pull=max(1, cfg.gym_steps_per_iteration), inline=cfg.gym_inline)
         self.recent_lengths: deque[int] = deque(maxlen=200)
@@ -184,6 +198,26 @@ class Trainer:
         self.best_curve = float(st.get("best_curve", -math.inf))
         if self.policy_ema is not None:
             self.policy_ema.load_state_dict(st.get("policy_ema", st["policy"]))
+
+    def _init_from(self, path: Path, parts: str) -> None:
+        """Start ``parts`` of the networks (normalisers included) from the run or checkpoint at ``path``."""
+        ckpt = path / checkpoint.CHECKPOINT if path.is_dir() else path
+        if not ckpt.exists():
+            raise SupertrackError(f"init_from={path}: no checkpoint there")
+        st = checkpoint.load(ckpt)
+        if st.get("character") != self.character.name:
+            raise SupertrackError(f"init_from={path}: its networks are for character {st.get('character')!r}, this "
+                                  f"run's is {self.character.name!r}")
+        for part in INIT_PARTS[parts]:
+            if part not in st:
+                raise SupertrackError(f"init_from={path}: its checkpoint holds no {part.replace('_', ' ')}")
+            try:
+                getattr(self.models, part).load_state_dict(st[part])
+            except RuntimeError:
+                net = st["config"][part]["net"]
+                raise SupertrackError(f"init_from={path}: its {part.replace('_', ' ')} is {net['layers']} x "
+                                      f"{net['units']}, not the size this run asks for") from None
+        self.progress(f"networks ({', '.join(INIT_PARTS[parts])}) from {ckpt}, iteration {st.get('iteration')}")
 
     @property
     def samples(self) -> int:

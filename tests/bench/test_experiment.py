@@ -64,3 +64,20 @@ def test_the_command_prints_each_variant_and_the_json(calls: list[list[str]], tm
     assert any(line.startswith("  offsets: final episode length 0.502") for line in out)
     assert any(line.startswith("  absolute: final episode length") for line in out)
     assert json.loads(out[-1])["variants"]["absolute"]["sets"] == ["gym.targets=absolute"]
+
+
+def test_transfer_trains_a_base_then_starts_variants_from_it(calls: list[list[str]], tmp_path: Path):
+    """transfer: a base run on walk and run, its zero-shot evaluation on the stylised walks, then from-scratch,
+    fine-tuned (init_from the base, body frozen) and world-model-only variants on them."""
+    result = xp.run_experiment("transfer", tmp_path, minutes=2, progress=lambda m: None)
+    trains = [c for c in calls if c[3] == "train"]
+    base = tmp_path / "base" / "seed0"
+    assert trains[0][trains[0].index("--data") + 1] == "deepmimic:walk,run"
+    assert trains[0][trains[0].index("--out") + 1] == str(base)
+    zero = next(c for c in calls if c[3] == "eval" and "--data" in c)
+    assert zero[4] == str(base) and zero[zero.index("--data") + 1] == "deepmimic:jog,zombie_walk,stealthy_walk"
+    assert "init_from" not in " ".join(trains[1])
+    assert f"init_from={base}" in trains[2] and "freeze=policy-body" in trains[2]
+    assert f"init_from={base}" in trains[3] and "init_parts=world_model" in trains[3]
+    assert result["base"]["zero_shot"]["normalized_episode_length"] == pytest.approx(1.0)  # the fake base: 10 min
+    assert (tmp_path / "zero_shot.json").exists() and (tmp_path / "transfer.png").stat().st_size > 0

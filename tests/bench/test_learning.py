@@ -45,7 +45,7 @@ class FakeProcess:
             self.stdout = iter(["training...\n", json.dumps({"iterations": 42}) + "\n"])
         else:
             run = Path(args[1])
-            name = args[args.index("--checkpoint") + 1]
+            name = args[args.index("--checkpoint") + 1] if "--checkpoint" in args else str(run / "checkpoint.pt")
             path = Path(name) if Path(name).exists() else run / "snapshots" / name
             st = torch.load(path)
             minutes = st.get("minutes", st.get("seconds", 0) / 60)

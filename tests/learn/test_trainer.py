@@ -584,3 +584,48 @@ def test_loss_scale_multiplies_the_terms_in_the_step(character: Character, refer
     assert all(torch.equal(v, tr.models.policy.state_dict()[k]) for k, v in pol.items())
     assert not all(torch.equal(v, tr.models.world_model.state_dict()[k]) for k, v in wm.items())
     assert rows[-1]["policy/lpos"] > 0
+
+
+def test_init_from_starts_the_networks_of_another_run_and_freeze_keeps_the_body(character: Character,
+                                                                                reference: Reference, tmp_path: Path):
+    """init_from=RUN (train --init-from) starts both networks, normalisers included, from RUN's checkpoint, and the
+    gym acts with that policy from the start; freeze=policy-body trains only the policy's last layer;
+    init_parts=world_model takes the world model alone; another network size or character is a clear error."""
+    src = make_trainer(character, reference, tmp_path / "src")
+    try:
+        fill(src)
+        train(src, 3)
+        src.save()
+    finally:
+        close(src)
+    cfg = tiny_config(seed=1)
+    cfg.init_from, cfg.freeze = str(tmp_path / "src"), "policy-body"
+    tr = make_trainer(character, reference, tmp_path / "dst", cfg=cfg)
+    try:
+        for part in ("world_model", "policy"):
+            assert state_equal(snapshot(getattr(tr.models, part)), snapshot(getattr(src.models, part))), part
+        assert tr.collector.policy is not None and state_equal(snapshot(tr.collector.policy), snapshot(src.models.policy))
+        assert tr.iteration == 0 and not tr.wm_weights.calibrated  # a new run: new optimisers, new weights
+        body = [m for m in tr.models.policy.net if isinstance(m, torch.nn.Linear)]
+        before = [snapshot(m) for m in body]
+        fill(tr)
+        train(tr, 3)
+        assert all(state_equal(snapshot(m), b) for m, b in zip(body[:-1], before[:-1], strict=True))
+        assert not state_equal(snapshot(body[-1]), before[-1])
+    finally:
+        close(tr)
+    cfg = tiny_config(seed=1)
+    cfg.init_from, cfg.init_parts = str(tmp_path / "src" / checkpoint.CHECKPOINT), "world_model"
+    wm_only = make_trainer(character, reference, tmp_path / "wm", cfg=cfg)
+    close(wm_only)
+    assert state_equal(snapshot(wm_only.models.world_model), snapshot(src.models.world_model))
+    assert not state_equal(snapshot(wm_only.models.policy), snapshot(src.models.policy))
+    assert wm_only.collector.policy is None  # a new policy: the gym starts with plain PD, as any new run
+    bigger = tiny_config()
+    bigger.init_from, bigger.world_model.net = str(tmp_path / "src"), NetConfig(2, 32)
+    with pytest.raises(SupertrackError, match=r"its world model is 2 x 64, not the size this run asks for"):
+        make_trainer(character, reference, tmp_path / "big", cfg=bigger)
+    nowhere = tiny_config()
+    nowhere.init_from = str(tmp_path / "nothing")
+    with pytest.raises(SupertrackError, match="no checkpoint there"):
+        make_trainer(character, reference, tmp_path / "none", cfg=nowhere)
