@@ -103,10 +103,14 @@ class Loop(Protocol):
 def drive(loop: Loop, budget: Budget, log_every_s: float, checkpoint_every_s: float, progress=print) -> dict:
     """The loop both trainers share: ``prepare``, then while the budget lasts ``step``, a log row
     every ``log_every_s`` and a checkpoint every ``checkpoint_every_s``; on the way out (budget
-    spent, Ctrl-C or an error) ``close``, a last log row and a checkpoint. Returns the last terms."""
+    spent, Ctrl-C or an error) ``close``, a last log row and a checkpoint, unless ``prepare`` did not
+    finish (nothing was learned; a new run's folder is left without a checkpoint, so it can be
+    started again). Returns the last terms."""
     terms: dict = {}
+    prepared = False
     try:
         loop.prepare(budget)
+        prepared = True
         last_log = last_ckpt = time.time()  # the cadences count from the first step
         while budget.running(loop.iteration):
             terms = loop.step()
@@ -123,5 +127,6 @@ def drive(loop: Loop, budget: Budget, log_every_s: float, checkpoint_every_s: fl
         loop.close()
         if terms:
             loop.write_log(terms, budget)
-        loop.save()
+        if prepared:
+            loop.save()
     return terms

@@ -156,7 +156,7 @@ class GymShard:
         self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2 + ((),), 0  # see _take_starts
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
-        self.done = self.fell = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
+        self.done = self.failed = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
         self.sim: BodyState | None = None
         self._kin_now: BodyState | None = None  # the reference at each character's current frame
         self._next: KinematicFrame | None = None  # and at the next
@@ -320,7 +320,7 @@ class GymShard:
         """End episodes that are over, hand them out, and reset those characters."""
         ends = self._ends
         done, fell = ends.done, ends.fallen
-        self.done, self.fell, self.timed_out = done, ends.failed, ends.timed_out  # self.fell: fell or diverged
+        self.done, self.failed, self.timed_out = done, ends.failed, ends.timed_out  # failed: fell or diverged
         idx = torch.nonzero(done).flatten()
         if idx.numel() == 0:
             return []
