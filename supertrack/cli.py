@@ -514,6 +514,14 @@ def cmd_experiment(args: argparse.Namespace) -> None:
               f"{f.get('survival_10s_median', float('nan')):.2f}, joint rotation error "
               f"{f.get('rot_err_rad_median', float('nan')):.3f} rad; first >= 0.5 at "
               f"{r['minutes_to_0.5_median']} min")
+        for seed, ol in r.get("open_loop", {}).items():
+            print(f"    {seed} world model open loop: {ol['pos_err_m_8']:.4f} m after 8 frames, "
+                  f"{ol.get('pos_err_m_32', float('nan')):.4f} m after 32 (x{ol['ratio_8']:.2f} of constant velocity "
+                  "after 8)")
+    if "base" in result:
+        z = result["base"]["zero_shot"]
+        print(f"  zero-shot ({result['base']['data']}, {result['base']['minutes']:g} min): episode length "
+              f"{z['normalized_episode_length']:.3f}, joint rotation error {z['rot_err_rad']:.3f} rad")
     print(f"wrote {Path(out) / (args.name + '.json')} and {result['png']}")
     if args.json:
         _print_json(result)

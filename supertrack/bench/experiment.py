@@ -51,6 +51,7 @@ class Experiment:
     # a variant's settings is its folder, and the base is evaluated on ``data`` as it is (zero-shot).
     base_data: str | None = None
     base_minutes: float = 10.0
+    open_loop: bool = False  # also each seed's world model open loop (bench world-model: 8 and 32 frames)
 
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
@@ -70,7 +71,8 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                "Fig. 14: offsets from the mocap learn much faster than absolute PD targets."),
     Experiment("world-model", (Variant("accelerations", ("world_model.predicts=acceleration",)),
                                Variant("velocities", ("world_model.predicts=velocity",))),
-               "Fig. 14: a world model of accelerations trains a better policy than one of velocities."),
+               "Fig. 14, 15: a world model of accelerations predicts better open loop and trains a better policy "
+               "than one of velocities.", open_loop=True),
     Experiment("windows", tuple(Variant(f"window {w}", (f"policy.window={w}",)) for w in (8, 16, 32, 64)),
                "Fig. 15: policy windows of 16 and 32 train well; 64 is unstable.", minutes=7.5),
     Experiment("target-velocity", (Variant("with", ("gym.target_velocity=true",)),
@@ -102,6 +104,20 @@ def _zero_shot(run: Path, data: str, episodes: int, cached: Path, progress) -> d
     res = figures(_last_json(_stream(learning._start(cmd), "[zero-shot]", progress), "zero-shot evaluation"))
     cached.write_text(json.dumps(res))
     return res
+
+
+def _open_loop(run: Path, progress) -> dict:
+    """``bench world-model RUN`` (kept in ``RUN/open_loop.json``): the world model's position error after 8
+    and 32 frames on fresh episodes, and against constant-velocity extrapolation."""
+    cached = run / "open_loop.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    cmd = _cli("bench", "world-model", str(run), "--json")
+    progress(f"[open loop] {' '.join(cmd[2:])}")
+    res = _last_json(_stream(learning._start(cmd), "[open loop]", progress), "bench world-model")
+    keep = {k: v for k, v in res.items() if k.startswith(("pos_err_m_", "const_vel_pos_err_m_", "ratio_"))}
+    cached.write_text(json.dumps(keep))
+    return keep
 
 
 def run_experiment(name: str, out: str | Path, minutes: float | None = None, seeds: int | None = None,
@@ -140,6 +156,9 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
             "iterations": [s["iterations"] for s in res["per_seed"].values()],
             "final_per_seed": finals,
         }
+        if exp.open_loop:
+            results[v.label]["open_loop"] = {seed: _open_loop(out / _folder(v.label) / seed, progress)
+                                             for seed in res["per_seed"]}
     from supertrack.eval.plots import plot_experiment
 
     zero = extra["base"]["zero_shot"] if base else None

@@ -81,3 +81,25 @@ def test_transfer_trains_a_base_then_starts_variants_from_it(calls: list[list[st
     assert f"init_from={base}" in trains[3] and "init_parts=world_model" in trains[3]
     assert result["base"]["zero_shot"]["normalized_episode_length"] == pytest.approx(1.0)  # the fake base: 10 min
     assert (tmp_path / "zero_shot.json").exists() and (tmp_path / "transfer.png").stat().st_size > 0
+
+
+def test_the_world_model_experiment_measures_each_seeds_open_loop_error(calls: list[list[str]], tmp_path: Path):
+    result = xp.run_experiment("world-model", tmp_path, minutes=2, progress=lambda m: None)
+    benches = [c for c in calls if c[3] == "bench"]
+    assert [c[4:6] for c in benches] == [["world-model", str(tmp_path / "accelerations" / "seed0")],
+                                         ["world-model", str(tmp_path / "velocities" / "seed0")]]
+    assert result["variants"]["velocities"]["open_loop"]["seed0"] == {"pos_err_m_8": 0.01, "pos_err_m_32": 0.05,
+                                                                      "const_vel_pos_err_m_8": 0.02, "ratio_8": 0.5}
+    calls.clear()
+    xp.run_experiment("world-model", tmp_path, minutes=2, progress=lambda m: None)
+    assert calls == []
+
+
+def test_the_command_prints_open_loop_and_zero_shot_figures(calls: list[list[str]], tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]):
+    from supertrack.cli import main
+
+    assert main(["experiment", "world-model", "--minutes", "2", "--out", str(tmp_path / "wm")]) == 0
+    assert "seed0 world model open loop: 0.0100 m after 8 frames" in capsys.readouterr().out
+    assert main(["experiment", "transfer", "--minutes", "2", "--out", str(tmp_path / "tr")]) == 0
+    assert "zero-shot (deepmimic:walk,run, 10 min): episode length 1.000" in capsys.readouterr().out

@@ -43,6 +43,9 @@ class FakeProcess:
             torch.save({"seconds": 60.0 * (before + minutes) + 0.5, "iteration": 42}, out / "checkpoint.pt")
             torch.save({"minutes": 1.5, "normalized_episode_length": 0.4}, out / "best.pt")
             self.stdout = iter(["training...\n", json.dumps({"iterations": 42}) + "\n"])
+        elif args[0] == "bench":  # bench world-model RUN
+            self.stdout = iter([json.dumps({"benchmark": "world_model", "pos_err_m_8": 0.01, "pos_err_m_32": 0.05,
+                                            "const_vel_pos_err_m_8": 0.02, "ratio_8": 0.5}) + "\n"])
         else:
             run = Path(args[1])
             name = args[args.index("--checkpoint") + 1] if "--checkpoint" in args else str(run / "checkpoint.pt")
