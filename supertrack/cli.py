@@ -507,7 +507,14 @@ def cmd_experiment(args: argparse.Namespace) -> None:
                             progress=lambda m: print(m, flush=True))
     print(f"experiment {args.name} on {result['data']}, {result['seeds']} seed(s) x {result['minutes']:g} min; "
           f"paper: {result['claim']}")
-    for label, r in result["variants"].items():
+    if "per_clip" in result:  # a comparison clip by clip
+        from supertrack.bench.compare import METHODS
+
+        rows = {m: {r["clip"]: r for r in result["per_clip"][m]["per_clip"]} for m in METHODS}
+        for clip in rows["supertrack"]:
+            print(f"  {clip}: " + ", ".join(f"{METHODS[m]} {rows[m][clip]['normalized_episode_length']:.3f}"
+                                            for m in METHODS) + " (normalised episode length)")
+    for label, r in result.get("variants", {}).items():
         f = r["final"] or {}
         print(f"  {label}: final episode length {f.get('normalized_episode_length_median', float('nan')):.3f} "
               f"(worst {f.get('normalized_episode_length_worst', float('nan')):.3f}), survival at 10 s "

@@ -52,6 +52,8 @@ class Experiment:
     base_data: str | None = None
     base_minutes: float = 10.0
     open_loop: bool = False  # also each seed's world model open loop (bench world-model: 8 and 32 frames)
+    # "compare": no variants; SuperTrack against PPO (bench compare, one seed), each evaluated per clip.
+    kind: str = "learning"
 
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
@@ -79,6 +81,10 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                                    Variant("without", ("gym.target_velocity=false",))),
                "§5.1 (the simulators): SuperTrack also learns where PD has no target velocity term "
                "(the Havok/Bullet case)."),
+    Experiment("imbalance", (),
+               "Fig. 11: with walk drawn 10x as often as the other clips, SuperTrack still learns the rare "
+               "clips; PPO learns mostly to walk.",
+               data="deepmimic:walk*10,run,jump,kick,punch", minutes=15.0, kind="compare"),
     Experiment("transfer", (Variant("from scratch"),
                             Variant("fine-tuned", ("init_from={base}", "freeze=policy-body", "policy.lr=1e-4")),
                             Variant("world model only", ("init_from={base}", "init_parts=world_model",
@@ -120,6 +126,33 @@ def _open_loop(run: Path, progress) -> dict:
     return keep
 
 
+def _compare_per_clip(exp: Experiment, out: Path, minutes: float, data: str, episodes: int, progress) -> dict:
+    """SuperTrack against PPO on ``data`` (bench compare), then each evaluated clip by clip."""
+    from supertrack.bench.compare import METHODS, compare
+    from supertrack.eval.plots import plot_compare_per_clip
+
+    both = compare(data, minutes, 0, out, episodes=episodes, progress=progress)
+    per_clip = {}
+    for method in METHODS:
+        cached = out / f"{method}_per_clip.json"
+        if not cached.exists():
+            cmd = _cli("eval", str(out / method), "--per-clip", "--episodes", str(episodes), "--max-seconds", "60",
+                       "--no-plots", "--json")
+            progress(f"[{method} per clip] {' '.join(cmd[2:])}")
+            res = _last_json(_stream(learning._start(cmd), f"[{method} per clip]", progress), "per-clip evaluation")
+            cached.write_text(json.dumps({k: res[k] for k in ("overall", "per_clip")}))
+        per_clip[method] = json.loads(cached.read_text())
+    png = plot_compare_per_clip({METHODS[m]: r for m, r in per_clip.items()}, out / f"{exp.name}.png",
+                                f"experiment {exp.name}: {data}, {minutes:g} min each", exp.claim)
+    result = {"experiment": exp.name, "claim": exp.claim, "data": data, "minutes": minutes, "seeds": 1,
+              "eval": {"episodes_per_clip": episodes, "max_seconds": 60.0, "deterministic": True},
+              "compare": {m: {k: both[m][k] for k in ("normalized_episode_length", "rot_err_rad", "iterations")}
+                          for m in METHODS},
+              "per_clip": per_clip, "png": str(png), **machine_info(os.cpu_count() or 1)}
+    (out / f"{exp.name}.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
 def run_experiment(name: str, out: str | Path, minutes: float | None = None, seeds: int | None = None,
                    data: str | None = None, episodes: int = 32, progress=print) -> dict:
     """Run experiment ``name`` (see :data:`EXPERIMENTS`) into ``out``; returns what ``NAME.json`` holds."""
@@ -131,6 +164,8 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
     data = data or exp.data
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if exp.kind == "compare":
+        return _compare_per_clip(exp, out, minutes, data, episodes, progress)
     extra, base = {}, None
     if exp.base_data:
         progress(f"[{name}] the base run: {exp.base_minutes:g} min on {exp.base_data}")

@@ -162,6 +162,32 @@ def plot_experiment(summaries: dict[str, list[dict]], path: str | Path, title: s
     return Path(path)
 
 
+def plot_compare_per_clip(results: dict[str, dict], path: str | Path, title: str, claim: str) -> Path:
+    """Per-clip bars of several methods' ``evaluate_per_clip`` results: normalised episode length
+    (solid) and S(10 s) (hatched) of each clip, one colour a method."""
+    clips = [r["clip"] for r in next(iter(results.values()))["per_clip"]]
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(clips) + 2), 4.5))
+    width = 0.8 / (2 * len(results))
+    for i, (label, res) in enumerate(results.items()):
+        rows = {r["clip"]: r for r in res["per_clip"]}
+        for j, (key, hatch) in enumerate((("normalized_episode_length", None), ("10s", "//"))):
+            values = [rows[c][key] if key in rows[c] else rows[c]["survival"].get(key, 0.0) for c in clips]
+            offset = (2 * i + j - (2 * len(results) - 1) / 2) * width
+            ax.bar([x + offset for x in range(len(clips))], values, width, color=f"C{i}", hatch=hatch,
+                   alpha=1.0 if hatch is None else 0.6,
+                   label=f"{label}: {'episode length' if hatch is None else 'S(10 s)'}")
+    ax.set_xticks(range(len(clips)), clips, rotation=30, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("evaluation per clip (deterministic)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    ax.set_title(f"{title}\npaper: {claim}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def plot_per_clip(result: dict, path: str | Path, title: str) -> Path:
     """Bars per clip of an ``evaluate_per_clip`` result: normalised episode length, S(10 s) and
     S(60 s) (those within its horizon), with the weighted overall figures as the last group."""

@@ -45,7 +45,7 @@ def test_each_variant_trains_with_its_settings(calls: list[list[str]], tmp_path:
 def test_every_experiments_settings_are_real_settings():
     """Each variant's --set items apply to the cpu preset (a typo would only fail an hour into a run)."""
     for exp in xp.EXPERIMENTS.values():
-        assert exp.variants and exp.claim
+        assert (exp.variants or exp.kind == "compare") and exp.claim
         for v in exp.variants:
             apply_overrides(preset("cpu"), list(v.sets))
 
@@ -103,3 +103,44 @@ def test_the_command_prints_open_loop_and_zero_shot_figures(calls: list[list[str
     assert "seed0 world model open loop: 0.0100 m after 8 frames" in capsys.readouterr().out
     assert main(["experiment", "transfer", "--minutes", "2", "--out", str(tmp_path / "tr")]) == 0
     assert "zero-shot (deepmimic:walk,run, 10 min): episode length 1.000" in capsys.readouterr().out
+
+
+def test_imbalance_compares_supertrack_and_ppo_clip_by_clip(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]):
+    """imbalance: bench compare on walk*10 with four rarer clips, then `eval --per-clip` of each method; the JSON
+    holds both methods' per-clip figures and the plot is written; a second call runs nothing."""
+    from test_compare import FakeProcess as CompareProcess
+
+    from supertrack.bench import compare as cmp
+
+    seen: list[list[str]] = []
+    clips = ["walk", "run", "jump", "kick", "punch"]
+
+    class PerClip:
+        def __init__(self, cmd: list[str]):
+            seen.append(cmd)
+            self.args, self.returncode = cmd, 0
+            ppo = "ppo" in cmd[4]
+            rows = [{"clip": c, "normalized_episode_length": (1.0 if c == "walk" or not ppo else 0.2),
+                     "survival": {"10s": 0.5}} for c in clips]
+            self.stdout = iter([json.dumps({"overall": rows[0], "per_clip": rows}) + "\n"])
+
+        def wait(self) -> int:
+            return 0
+
+    monkeypatch.setattr(cmp, "_start", lambda cmd: CompareProcess(cmd, seen, None))
+    monkeypatch.setattr(bl, "_start", PerClip)
+    result = xp.run_experiment("imbalance", tmp_path, minutes=2, progress=lambda m: None)
+    assert [c[3] for c in seen] == ["train", "baseline", "eval", "eval", "eval", "eval"]
+    assert seen[0][seen[0].index("--data") + 1] == "deepmimic:walk*10,run,jump,kick,punch"
+    assert all("--per-clip" in c for c in seen[4:])
+    ppo = {r["clip"]: r["normalized_episode_length"] for r in result["per_clip"]["ppo"]["per_clip"]}
+    assert ppo["walk"] == 1.0 and ppo["punch"] == 0.2
+    assert result["compare"]["supertrack"]["iterations"] == 7 and (tmp_path / "imbalance.png").stat().st_size > 0
+    seen.clear()
+    from supertrack.cli import main
+
+    assert main(["experiment", "imbalance", "--minutes", "2", "--out", str(tmp_path)]) == 0
+    assert [c[3] for c in seen] == ["eval", "eval"]  # the comparison's own evaluations; trainings and per clip kept
+    out = capsys.readouterr().out
+    assert "  punch: SuperTrack (cpu preset) 1.000, PPO (rsl_rl, Table 3) 0.200" in out
