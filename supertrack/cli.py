@@ -499,6 +499,28 @@ def _add_experiment_parser(sub) -> None:
     xp.set_defaults(fn=cmd_experiment)
 
 
+def cmd_bench_push(args: argparse.Namespace) -> None:
+    from supertrack.bench.push import bench_push
+    from supertrack.eval.run import open_run
+
+    try:
+        forces = tuple(float(f) for f in args.forces.split(",") if f.strip())
+    except ValueError:
+        raise SupertrackError(f"--forces {args.forces!r}: newtons, comma-separated (e.g. 0,200,400)") from None
+    if not forces or min(forces) < 0:
+        raise SupertrackError(f"--forces {args.forces!r}: one or more sizes of 0 N or more")
+    _setup_threads(1)
+    run = open_run(args.run, None, args.checkpoint)
+    print(f"bench push: {args.run} (iteration {run.iteration}), {args.episodes} characters a size, a push of "
+          f"{args.duration:g} s on the root in a random horizontal direction 2 s in; survived = up 4 s later",
+          flush=True)
+    result = bench_push(run, forces, args.episodes, duration_s=args.duration, progress=lambda m: print(m, flush=True))
+    print(f"largest push survived by half: {result['largest_survived_by_half_n']} N, by all: "
+          f"{result['largest_survived_by_all_n']} N")
+    if args.json:
+        _print_json(result)
+
+
 def cmd_experiment(args: argparse.Namespace) -> None:
     from supertrack.bench.experiment import run_experiment
 
@@ -648,6 +670,16 @@ def build_parser() -> argparse.ArgumentParser:
     bw.add_argument("--windows", type=int, default=512, help="rollout windows (default 512)")
     bw.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bw.set_defaults(fn=cmd_bench_world_model)
+
+    bp = bench.add_parser("push", help="the largest push a policy survives (DeepMimic's protocol)")
+    bp.add_argument("run", help="run folder")
+    bp.add_argument("--forces", default=",".join(f"{f:g}" for f in (0, 100, 200, 300, 400, 600, 800, 1200)),
+                    help="push sizes in newtons, comma-separated (default 0,100,200,300,400,600,800,1200)")
+    bp.add_argument("--duration", type=float, default=0.2, help="seconds each push lasts (default 0.2)")
+    bp.add_argument("--episodes", type=int, default=32, help="characters per size (default 32)")
+    bp.add_argument("--checkpoint", default=None, help="networks to load (default: the run's last checkpoint)")
+    bp.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bp.set_defaults(fn=cmd_bench_push)
 
     demo = sub.add_parser("demo", help="the main job on the default dataset: train briefly, then evaluate")
     demo.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")

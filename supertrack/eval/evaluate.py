@@ -49,8 +49,9 @@ def _interval(x: torch.Tensor) -> float:
 
 
 def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg: GymConfig,
-             cfg: EvalConfig, progress=None) -> dict:
-    """Run the evaluation episodes; returns the JSON-ready figures (see the module docstring)."""
+             cfg: EvalConfig, progress=None, perturb=None) -> dict:
+    """Run the evaluation episodes; returns the JSON-ready figures (see the module docstring).
+    ``perturb(frame, shard)``, if given, is called before each control step (a push, say)."""
     n = cfg.episodes
     shard = GymShard(character, reference, replace(gym_cfg, max_frames=0, compile=False), n, seed=cfg.seed)
     fps = reference.fps
@@ -62,6 +63,8 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     head = character.head
     with torch.no_grad():
         for f in range(frames):
+            if perturb is not None:
+                perturb(f, shard)
             kin_next = shard.kin_next
             shard.control(policy)
             sim = shard.advance()

@@ -270,6 +270,12 @@ class GymShard:
         springs, dof_vel = self.kin.joint_targets_to_q(target_rot.double(), target_vel.double())
         self._set_springs(springs, dof_vel)
 
+    def push(self, force_w: Tensor | None) -> None:
+        """An external force ``[N, 3]`` (world frame, newtons) on each character's root body at its
+        frame origin, from the next physics step on until changed; ``None``: no force. (On the free
+        joint's translational dofs the generalised force is the force itself.)"""
+        self._control[:, :, 0:3] = 0.0 if force_w is None else force_w.double().numpy()[:, None, :]
+
     def _set_springs(self, springs: Tensor, dof_vel: Tensor) -> None:
         """``springs [N, nq - 7]`` into each model's ``qpos_spring``; ``kd * dof_vel`` as forces."""
         for view, row in zip(self._springs, springs.numpy(), strict=True):
