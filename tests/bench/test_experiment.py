@@ -33,7 +33,8 @@ def test_each_variant_trains_with_its_settings(calls: list[list[str]], tmp_path:
         assert c[c.index("--out") + 1] == str(tmp_path / f"lag_{lag}" / "seed0")
     assert list(result["variants"]) == ["lag 1", "lag 15", "lag 100"]
     v = result["variants"]["lag 15"]
-    assert v["sets"] == ["policy_lag=15"] and v["final"]["normalized_episode_length_median"] == pytest.approx(120.5 / 60 / 4)
+    assert v["sets"] == ["policy_lag=15"]
+    assert v["final"]["normalized_episode_length_median"] == pytest.approx(120.5 / 60 / 4)
     assert "Fig. 11" in result["claim"] and result["seeds"] == 1 and result["minutes"] == 2
     assert json.loads((tmp_path / "policy-lag.json").read_text())["experiment"] == "policy-lag"
     assert (tmp_path / "policy-lag.png").stat().st_size > 0

@@ -604,7 +604,8 @@ def test_init_from_starts_the_networks_of_another_run_and_freeze_keeps_the_body(
     try:
         for part in ("world_model", "policy"):
             assert state_equal(snapshot(getattr(tr.models, part)), snapshot(getattr(src.models, part))), part
-        assert tr.collector.policy is not None and state_equal(snapshot(tr.collector.policy), snapshot(src.models.policy))
+        assert tr.collector.policy is not None
+        assert state_equal(snapshot(tr.collector.policy), snapshot(src.models.policy))
         assert tr.iteration == 0 and not tr.wm_weights.calibrated  # a new run: new optimisers, new weights
         body = [m for m in tr.models.policy.net if isinstance(m, torch.nn.Linear)]
         before = [snapshot(m) for m in body]
