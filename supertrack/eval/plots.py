@@ -117,11 +117,17 @@ def plot_learning(curves: dict[str, list[dict]], path: str | Path, title: str) -
         top.plot(t, [p["normalized_episode_length"] for p in curve], "o-", color=color, label=f"{name} ep. length")
         top.plot(t, [p["survival_10s"] for p in curve], "s--", color=color, alpha=0.6, label=f"{name} S(10 s)")
         bottom.plot(t, [p["rot_err_rad"] for p in curve], "o-", color=color, label=name)
-    top.set_ylabel("evaluation (deterministic)")
+    top.set_title(title, fontsize=9)
+    return _save_minutes_figure(fig, top, bottom, path, "evaluation (deterministic)")
+
+
+def _save_minutes_figure(fig, top, bottom, path: str | Path, top_label: str) -> Path:
+    """Label, grid and save a two-panel figure against training minutes (evaluation above, joint
+    rotation error below)."""
+    top.set_ylabel(top_label)
     top.set_ylim(-0.02, 1.02)
     top.grid(alpha=0.3)
     top.legend(fontsize=7, ncol=2)
-    top.set_title(title, fontsize=9)
     bottom.set_ylabel("joint rotation error (rad)")
     bottom.set_xlabel("training minutes (wall-clock, compile included)")
     bottom.grid(alpha=0.3)
@@ -148,18 +154,8 @@ def plot_experiment(summaries: dict[str, list[dict]], path: str | Path, title: s
             top.plot(t, [r.get("normalized_episode_length_worst") for r in rows], "--", color=color, alpha=0.6,
                      label=f"{label}, worst seed")
         bottom.plot(t, [r.get("rot_err_rad_median") for r in rows], "o-", color=color, label=label)
-    top.set_ylabel("episode length (eval, median)")
-    top.set_ylim(-0.02, 1.02)
-    top.grid(alpha=0.3)
-    top.legend(fontsize=7, ncol=2)
     top.set_title(f"{title}\npaper: {claim}", fontsize=8)
-    bottom.set_ylabel("joint rotation error (rad)")
-    bottom.set_xlabel("training minutes (wall-clock, compile included)")
-    bottom.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _save_minutes_figure(fig, top, bottom, path, "episode length (eval, median)")
 
 
 def plot_compare_per_clip(results: dict[str, dict], path: str | Path, title: str, claim: str) -> Path:
