@@ -262,7 +262,9 @@ def cmd_render_world_model(args: argparse.Namespace) -> None:
     from supertrack.viz.video import render_world_model
 
     _setup_threads(1)
-    path = render_world_model(open_run(args.run), args.out)
+    if args.frames < 1:
+        raise SupertrackError(f"--frames {args.frames}: one frame or more")
+    path = render_world_model(open_run(args.run), args.out, frames_ahead=args.frames)
     print(f"wrote {path}")
 
 
@@ -663,6 +665,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw = sub.add_parser("render-world-model", help="the world model's open-loop prediction beside the simulation")
     rw.add_argument("run", help="run folder")
     rw.add_argument("--out", required=True, help="FILE.png (four moments), .mp4 or .gif")
+    rw.add_argument("--frames", type=int, default=32, help="frames the world model predicts open loop (default 32)")
     rw.set_defaults(fn=cmd_render_world_model)
 
     bw = bench.add_parser("world-model", help="open-loop world-model error against constant velocity")

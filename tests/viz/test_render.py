@@ -64,3 +64,26 @@ def test_unknown_video_suffix_is_a_clear_error(tmp_path):
     """Only .mp4 and .gif are written; anything else is a SupertrackError."""
     with pytest.raises(SupertrackError, match="mp4 or .gif"):
         write_video([np.zeros((8, 8, 3), np.uint8)], tmp_path / "x.avi", fps=30)
+
+
+def test_the_world_model_view_rolls_out_64_frames_and_more(scene_parts, tmp_path):
+    """render-world-model --frames 64 (issue 13's long windows): the open-loop prediction beside the simulation, one
+    video frame per predicted frame and the start; the .png strip picks four moments of it."""
+    from supertrack.eval.run import Run
+    from supertrack.learn.config import preset
+    from supertrack.learn.features import fit_stats
+    from supertrack.learn.networks import NetConfig
+    from supertrack.learn.trainer import build_models
+    from supertrack.viz.video import render_world_model
+
+    character, ref = scene_parts
+    cfg = preset("cpu")
+    cfg.policy.net = cfg.world_model.net = NetConfig(2, 32)
+    cfg.gym.compile = False
+    torch.manual_seed(0)
+    run = Run(tmp_path, cfg, character, ref, build_models(cfg, character, fit_stats(ref, character)), 0, 0)
+    path = render_world_model(run, tmp_path / "wm.gif", frames_ahead=64, warmup_s=0.1, width=96, height=72)
+    assert len([f for f in imageio.get_reader(path)]) == 65
+    strip = imageio.imread(render_world_model(run, tmp_path / "wm.png", frames_ahead=64, warmup_s=0.1, width=96,
+                                              height=72))
+    assert strip.shape[:2] == (72, 4 * 96)
