@@ -496,6 +496,8 @@ def _add_experiment_parser(sub) -> None:
     xp.add_argument("--seeds", type=int, default=None, help="seeds a variant (default: the experiment's, mostly 1)")
     xp.add_argument("--data", default=None, help="data spec (default: the experiment's, deepmimic:walk)")
     xp.add_argument("--episodes", type=int, default=32, help="evaluation episodes of each snapshot (default 32)")
+    xp.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="a setting for every training of the experiment, before each variant's own (repeatable)")
     xp.add_argument("--out", default=None, help="folder (default runs/experiment_<name>)")
     xp.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     xp.set_defaults(fn=cmd_experiment)
@@ -527,7 +529,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     from supertrack.bench.experiment import run_experiment
 
     out = args.out or f"runs/experiment_{args.name}"
-    result = run_experiment(args.name, out, args.minutes, args.seeds, args.data, args.episodes,
+    result = run_experiment(args.name, out, args.minutes, args.seeds, args.data, args.episodes, args.set,
                             progress=lambda m: print(m, flush=True))
     print(f"experiment {args.name} on {result['data']}, {result['seeds']} seed(s) x {result['minutes']:g} min; "
           f"paper: {result['claim']}")

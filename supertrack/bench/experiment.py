@@ -154,8 +154,10 @@ def _compare_per_clip(exp: Experiment, out: Path, minutes: float, data: str, epi
 
 
 def run_experiment(name: str, out: str | Path, minutes: float | None = None, seeds: int | None = None,
-                   data: str | None = None, episodes: int = 32, progress=print) -> dict:
-    """Run experiment ``name`` (see :data:`EXPERIMENTS`) into ``out``; returns what ``NAME.json`` holds."""
+                   data: str | None = None, episodes: int = 32, sets: list[str] | None = None,
+                   progress=print) -> dict:
+    """Run experiment ``name`` (see :data:`EXPERIMENTS`) into ``out``; returns what ``NAME.json`` holds.
+    ``sets``: settings for every training of it (before each variant's own), e.g. smaller networks."""
     if name not in EXPERIMENTS:
         raise SupertrackError(f"unknown experiment {name!r}; known: {list(EXPERIMENTS)}")
     exp = EXPERIMENTS[name]
@@ -164,19 +166,22 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
     data = data or exp.data
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    common = list(sets or [])
     if exp.kind == "compare":
+        if common:
+            raise SupertrackError(f"experiment {name} compares the presets as they are: --set is not taken")
         return _compare_per_clip(exp, out, minutes, data, episodes, progress)
     extra, base = {}, None
     if exp.base_data:
         progress(f"[{name}] the base run: {exp.base_minutes:g} min on {exp.base_data}")
-        bench_learning(exp.base_data, exp.base_minutes, 1, out / "base", snapshot_minutes=exp.base_minutes,
+        bench_learning(exp.base_data, exp.base_minutes, 1, out / "base", common, snapshot_minutes=exp.base_minutes,
                        episodes=episodes, progress=progress)
         base = out / "base" / "seed0"
         extra["base"] = {"data": exp.base_data, "minutes": exp.base_minutes, "run": str(base),
                          "zero_shot": _zero_shot(base, data, episodes, out / "zero_shot.json", progress)}
     results = {}
     for i, v in enumerate(exp.variants):
-        sets = [item.replace("{base}", str(base)) for item in v.sets]
+        sets = common + [item.replace("{base}", str(base)) for item in v.sets]
         progress(f"[{name}] variant {i + 1} of {len(exp.variants)}: {v.label} ({' '.join(sets) or 'defaults'}), "
                  f"{seeds} seed(s) x {minutes:g} min on {data}")
         res = bench_learning(data, minutes, seeds, out / _folder(v.label), sets,
@@ -201,7 +206,7 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
                           f"experiment {name}: {data}, {seeds} seed(s) x {minutes:g} min a variant", exp.claim,
                           {f"zero-shot ({exp.base_data}, {exp.base_minutes:g} min)": zero} if zero else None)
     result = {"experiment": name, "claim": exp.claim, "data": data, "minutes": minutes, "seeds": seeds,
-              "eval": {"episodes": episodes, "max_seconds": 60.0, "deterministic": True},
+              "sets": common, "eval": {"episodes": episodes, "max_seconds": 60.0, "deterministic": True},
               "variants": results, **extra, "png": str(png), **machine_info(os.cpu_count() or 1)}
     (out / f"{name}.json").write_text(json.dumps(result, indent=1))
     return result

@@ -41,6 +41,11 @@ def test_each_variant_trains_with_its_settings(calls: list[list[str]], tmp_path:
     calls.clear()
     xp.run_experiment("policy-lag", tmp_path, minutes=2, progress=lambda m: None)
     assert calls == []  # every variant already there: nothing trained or evaluated again
+    # Settings for every training go before each variant's own.
+    xp.run_experiment("policy-lag", tmp_path / "small", minutes=2, sets=["policy.net.units=64"],
+                      progress=lambda m: None)
+    train = next(c for c in calls if c[3] == "train")
+    assert train.index("policy.net.units=64") < train.index("policy_lag=1")
 
 
 def test_every_experiments_settings_are_real_settings():
