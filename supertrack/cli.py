@@ -503,6 +503,25 @@ def _add_experiment_parser(sub) -> None:
     xp.set_defaults(fn=cmd_experiment)
 
 
+def cmd_bench_train_step(args: argparse.Namespace) -> None:
+    from supertrack.bench.train_step import bench_train_step
+
+    if args.steps < 1 or args.gym_seconds <= 0:
+        raise SupertrackError("bench train-step needs --steps >= 1 and --gym-seconds > 0")
+    print(f"bench train-step: the {args.preset} preset's steps on {args.data or 'a synthetic motion'}", flush=True)
+    try:
+        r = bench_train_step(args.preset, args.data, args.steps, gym_seconds=args.gym_seconds, threads=args.threads,
+                             sets=args.set, progress=lambda m: print(m, flush=True))
+    except ValueError as e:  # a bad --set
+        raise SupertrackError(str(e)) from None
+    print(f"{r['device']}{' (' + r['cuda_device'] + ')' if r['cuda_device'] else ''}: world model "
+          f"{r['world_model']['steps_per_s']} steps/s, policy {r['policy']['steps_per_s']} steps/s, "
+          f"{r['iterations_per_s']} iterations/s; gym {r['gym']['samples_per_s']:,.0f} samples/s with "
+          f"{r['gym']['threads']} threads; cpu {r['cpu']}")
+    if args.json:
+        _print_json(r)
+
+
 def cmd_bench_push(args: argparse.Namespace) -> None:
     from supertrack.bench.push import bench_push
     from supertrack.eval.run import open_run
@@ -675,6 +694,16 @@ def build_parser() -> argparse.ArgumentParser:
     bw.add_argument("--windows", type=int, default=512, help="rollout windows (default 512)")
     bw.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bw.set_defaults(fn=cmd_bench_world_model)
+
+    bt = bench.add_parser("train-step", help="steps/s of a preset's world-model and policy steps, the gym's samples/s")
+    bt.add_argument("--preset", default="paper", choices=["cpu", "paper"], help="training preset (default paper)")
+    bt.add_argument("--data", default=None, help="data spec (default: a synthetic motion, no data or network needed)")
+    bt.add_argument("--steps", type=int, default=20, help="timed steps of each network (default 20)")
+    bt.add_argument("--gym-seconds", type=float, default=20.0, help="seconds the gym is timed (default 20)")
+    bt.add_argument("--threads", type=int, default=None, help="gym threads (default: every core)")
+    bt.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting (repeatable)")
+    bt.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bt.set_defaults(fn=cmd_bench_train_step)
 
     bp = bench.add_parser("push", help="the largest push a policy survives (DeepMimic's protocol)")
     bp.add_argument("run", help="run folder")

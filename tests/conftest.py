@@ -10,6 +10,7 @@ import torch
 
 from supertrack.math.quat import quat_from_euler
 from supertrack.mocap.skeleton import Clip, Skeleton
+from supertrack.mocap.synthetic import write_synthetic_deepmimic  # noqa: F401  (tests import it from here)
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -79,38 +80,6 @@ def synthetic_clip(frames: int = 120, fps: float = 60.0, cyclic: bool = False) -
     root = torch.stack((0 * t, -1.0 * t, 0.95 + 0.02 * torch.sin(2 * phase)), dim=-1)
     return Clip("synthetic", skel, root, rot_l, fps, cyclic=cyclic, source="<synthetic>",
                 source_fps=fps)
-
-
-def write_synthetic_deepmimic(folder: Path, frames: int = 90) -> Path:
-    """A DeepMimic motion file (``humanoid3d_synthetic.txt``, 30 Hz, Y up) beside the embedded
-    humanoid3d character file in ``folder``: the knees and elbows (DeepMimic's revolute joints) bend,
-    the hips swing, the root moves forward. For tests of the hinge paths on a bare clone."""
-    import json
-
-    from supertrack.mocap.deepmimic_data import CHARACTER_FILE
-    from supertrack.mocap.humanoid3d import write_character
-
-    def about(axis: int, angle: float) -> list[float]:
-        q = [math.cos(angle / 2), 0.0, 0.0, 0.0]
-        q[1 + axis] = math.sin(angle / 2)
-        return q
-
-    dt, rows = 1 / 30, []
-    for i in range(frames):
-        phase = 2 * math.pi * i * dt  # one cycle a second
-        legs, arms = [], []
-        for sign in (1.0, -1.0):  # right, then left
-            swing = 0.4 * sign * math.sin(phase)
-            legs.append(about(2, swing) + [-0.3 * (1 - math.cos(phase + sign))] + about(2, -0.2 * swing))
-            arms.append(about(2, -swing) + [0.4 + 0.2 * math.sin(phase)])
-        rows.append([dt, 0.0, 0.85, 0.6 * i * dt, 1.0, 0.0, 0.0, 0.0]  # root position, rotation
-                    + about(0, 0.05 * math.sin(2 * phase)) + about(0, 0.0)  # chest, neck
-                    + legs[0] + arms[0] + legs[1] + arms[1])  # right hip/knee/ankle, shoulder/elbow; left
-    folder.mkdir(parents=True, exist_ok=True)
-    write_character(folder / CHARACTER_FILE)
-    path = folder / "humanoid3d_synthetic.txt"
-    path.write_text(json.dumps({"Loop": "none", "Frames": rows}))
-    return path
 
 
 def synthetic_deepmimic(folder: Path):
