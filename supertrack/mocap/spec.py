@@ -4,8 +4,7 @@
   :func:`supertrack.mocap.database.clip_tags`: a clip's name, the words of its name with and without
   their digits, its folder and its kind), e.g. ``../shared/data/lafan1#exclude=ground,obstacles``;
 - ``#seconds=A-B``: keep only seconds ``A`` to ``B`` of each clip the spec names (``A-`` to the end,
-  ``-B`` from the start), e.g. ``lafan1/ground2_subject2.bvh#seconds=0-12.5``.
-
+  ``-B`` from the start), e.g. ``lafan1/ground2_subject2.bvh#seconds=0-12.5``;
 - ``#weight=W``: draw reference-state starts from this spec's clips ``W`` times as often per second
   of motion as from the others (the default draws every second of every clip alike); after
   ``deepmimic:``, ``NAME*W`` weighs one clip of the list, e.g. ``deepmimic:walk*10,run,jump``
