@@ -52,7 +52,8 @@ def constant_velocity_window(seed: int = 0) -> Window:
 
 def world_model(bias: float | None) -> WorldModel:
     """A small world model (identity normalisers); with ``bias`` its net outputs that constant, else it is random."""
-    stats = FeatureStats(Normalizer.empty(16 * B + 3), Normalizer.empty(9 * J), Normalizer.empty(6 * B))
+    stats = FeatureStats(Normalizer.empty(16 * B + 3), Normalizer.empty(9 * J), Normalizer.empty(6 * B),
+                         Normalizer.empty(6 * B))
     wm = WorldModel(B, J, NetConfig(2, 32), stats)
     if bias is not None:
         with torch.no_grad():
