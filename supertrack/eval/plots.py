@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -154,7 +155,7 @@ def plot_experiment(summaries: dict[str, list[dict]], path: str | Path, title: s
             top.plot(t, [r.get("normalized_episode_length_worst") for r in rows], "--", color=color, alpha=0.6,
                      label=f"{label}, worst seed")
         bottom.plot(t, [r.get("rot_err_rad_median") for r in rows], "o-", color=color, label=label)
-    top.set_title(f"{title}\npaper: {claim}", fontsize=8)
+    top.set_title(f"{title}\n" + textwrap.fill(f"paper: {claim}", 100), fontsize=8)
     return _save_minutes_figure(fig, top, bottom, path, "episode length (eval, median)")
 
 
@@ -177,7 +178,7 @@ def plot_compare_per_clip(results: dict[str, dict], path: str | Path, title: str
     ax.set_ylabel("evaluation per clip (deterministic)")
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
-    ax.set_title(f"{title}\npaper: {claim}", fontsize=8)
+    ax.set_title(f"{title}\n" + textwrap.fill(f"paper: {claim}", 100), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
