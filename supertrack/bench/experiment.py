@@ -100,30 +100,28 @@ def _folder(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")
 
 
-def _zero_shot(run: Path, data: str, episodes: int, cached: Path, progress) -> dict:
-    """``eval RUN --data DATA`` of the run as it is (kept in ``cached``): the figures before any transfer."""
+def _cached_run(cmd: list[str], cached: Path, tag: str, progress, keep=lambda res: res) -> dict:
+    """``keep`` of the JSON that the CLI command ``cmd`` prints, kept in ``cached`` (not run again)."""
     if cached.exists():
         return json.loads(cached.read_text())
-    cmd = _cli("eval", str(run), "--data", data, "--episodes", str(episodes), "--max-seconds", "60", "--no-plots",
-               "--json")
-    progress(f"[zero-shot] {' '.join(cmd[2:])}")
-    res = figures(_last_json(_stream(learning._start(cmd), "[zero-shot]", progress), "zero-shot evaluation"))
+    progress(f"[{tag}] {' '.join(cmd[2:])}")
+    res = keep(_last_json(_stream(learning._start(cmd), f"[{tag}]", progress), tag))
     cached.write_text(json.dumps(res))
     return res
+
+
+def _zero_shot(run: Path, data: str, episodes: int, cached: Path, progress) -> dict:
+    """``eval RUN --data DATA`` of the run as it is (kept in ``cached``): the figures before any transfer."""
+    return _cached_run(_cli("eval", str(run), "--data", data, "--episodes", str(episodes), "--max-seconds", "60",
+                            "--no-plots", "--json"), cached, "zero-shot", progress, figures)
 
 
 def _open_loop(run: Path, progress) -> dict:
     """``bench world-model RUN`` (kept in ``RUN/open_loop.json``): the world model's position error after 8
     and 32 frames on fresh episodes, and against constant-velocity extrapolation."""
-    cached = run / "open_loop.json"
-    if cached.exists():
-        return json.loads(cached.read_text())
-    cmd = _cli("bench", "world-model", str(run), "--json")
-    progress(f"[open loop] {' '.join(cmd[2:])}")
-    res = _last_json(_stream(learning._start(cmd), "[open loop]", progress), "bench world-model")
-    keep = {k: v for k, v in res.items() if k.startswith(("pos_err_m_", "const_vel_pos_err_m_", "ratio_"))}
-    cached.write_text(json.dumps(keep))
-    return keep
+    return _cached_run(_cli("bench", "world-model", str(run), "--json"), run / "open_loop.json", "open loop", progress,
+                       lambda res: {k: v for k, v in res.items()
+                                    if k.startswith(("pos_err_m_", "const_vel_pos_err_m_", "ratio_"))})
 
 
 def _compare_per_clip(exp: Experiment, out: Path, minutes: float, data: str, episodes: int, progress) -> dict:
@@ -132,16 +130,10 @@ def _compare_per_clip(exp: Experiment, out: Path, minutes: float, data: str, epi
     from supertrack.eval.plots import plot_compare_per_clip
 
     both = compare(data, minutes, 0, out, episodes=episodes, progress=progress)
-    per_clip = {}
-    for method in METHODS:
-        cached = out / f"{method}_per_clip.json"
-        if not cached.exists():
-            cmd = _cli("eval", str(out / method), "--per-clip", "--episodes", str(episodes), "--max-seconds", "60",
-                       "--no-plots", "--json")
-            progress(f"[{method} per clip] {' '.join(cmd[2:])}")
-            res = _last_json(_stream(learning._start(cmd), f"[{method} per clip]", progress), "per-clip evaluation")
-            cached.write_text(json.dumps({k: res[k] for k in ("overall", "per_clip")}))
-        per_clip[method] = json.loads(cached.read_text())
+    per_clip = {m: _cached_run(_cli("eval", str(out / m), "--per-clip", "--episodes", str(episodes), "--max-seconds",
+                                    "60", "--no-plots", "--json"), out / f"{m}_per_clip.json", f"{m} per clip",
+                               progress, lambda res: {k: res[k] for k in ("overall", "per_clip")})
+                for m in METHODS}
     png = plot_compare_per_clip({METHODS[m]: r for m, r in per_clip.items()}, out / f"{exp.name}.png",
                                 f"experiment {exp.name}: {data}, {minutes:g} min each", exp.claim)
     result = {"experiment": exp.name, "claim": exp.claim, "data": data, "minutes": minutes, "seeds": 1,

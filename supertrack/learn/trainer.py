@@ -132,6 +132,7 @@ class Trainer:
         self.best_curve = -math.inf  # the training curve's value when best.pt was written
         self.diag: dict[str, float] = {}  # what tells the causes of slow learning apart (logged)
         self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
+        self.loss_scale = asdict(cfg.loss_scale)  # per-term multipliers, read once (not per step)
         # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead; of the
         # window-level loss terms, the passes over the whole window.
         compiled = (lambda f: torch.compile(f, dynamic=False)) if cfg.compile else (lambda f: f)
@@ -275,7 +276,7 @@ class Trainer:
     def _apply(self, opt, params, weights: LossWeights, terms: dict, clip: float) -> float | None:
         """One optimiser step on the weighted terms; returns the gradient norm before clipping, or
         None (and no step) if the loss is not finite."""
-        total = weights.total(terms, asdict(self.cfg.loss_scale))
+        total = weights.total(terms, self.loss_scale)
         opt.zero_grad(set_to_none=True)
         if not torch.isfinite(total):
             return None
