@@ -523,11 +523,11 @@ def cmd_bench_train_step(args: argparse.Namespace) -> None:
 
 
 def cmd_bench_push(args: argparse.Namespace) -> None:
-    from supertrack.bench.push import bench_push
+    from supertrack.bench.push import FORCES_N, bench_push
     from supertrack.eval.run import open_run
 
     try:
-        forces = tuple(float(f) for f in args.forces.split(",") if f.strip())
+        forces = FORCES_N if args.forces is None else tuple(float(f) for f in args.forces.split(",") if f.strip())
     except ValueError:
         raise SupertrackError(f"--forces {args.forces!r}: newtons, comma-separated (e.g. 0,200,400)") from None
     if not forces or min(forces) < 0:
@@ -707,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bp = bench.add_parser("push", help="the largest push a policy survives (DeepMimic's protocol)")
     bp.add_argument("run", help="run folder")
-    bp.add_argument("--forces", default=",".join(f"{f:g}" for f in (0, 100, 200, 300, 400, 600, 800, 1200)),
+    bp.add_argument("--forces", default=None,
                     help="push sizes in newtons, comma-separated (default 0,100,200,300,400,600,800,1200)")
     bp.add_argument("--duration", type=float, default=0.2, help="seconds each push lasts (default 0.2)")
     bp.add_argument("--episodes", type=int, default=32, help="characters per size (default 32)")

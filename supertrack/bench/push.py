@@ -30,7 +30,7 @@ def push_directions(n: int, seed: int) -> torch.Tensor:
 
 
 def survive_push(run: Run, force_n: float, episodes: int = 32, at_s: float = 2.0, duration_s: float = 0.2,
-                 after_s: float = 4.0, seed: int = 0, policy=None) -> dict:
+                 after_s: float = 4.0, seed: int = 0) -> dict:
     """One push size: ``up_at_push`` (the share up when it began), ``survived`` (of those, the share up
     ``after_s`` later) and the evaluation's figures over the whole ``at_s + after_s``."""
     fps = run.reference.fps
@@ -43,7 +43,7 @@ def survive_push(run: Run, force_n: float, episodes: int = 32, at_s: float = 2.0
         elif frame == stop:
             shard.push(None)
 
-    res = evaluate(run.character, run.reference, policy or run.models.policy, run.config.gym,
+    res = evaluate(run.character, run.reference, run.models.policy, run.config.gym,
                    EvalConfig(episodes=episodes, max_seconds=at_s + after_s, seed=seed), perturb=perturb)
     dt = res["survival_curve_dt_s"]
     curve = res["survival_curve"]
