@@ -4,7 +4,8 @@
 step 100, 0.65 at 1,000 and 0.83 at 2,000 with beta2 = 0.999), which on a CPU budget of a few
 thousand iterations is most of a run; ``adam`` with betas (0.9, 0.95) is what SuperTrack's
 descendants use. ``muon`` orthogonalises the updates of the hidden matrices (torch.optim.Muon,
-learning rate matched to AdamW's RMS) and keeps Adam for the first and last layers and the biases.
+learning rate matched to AdamW's RMS) and keeps Adam for the first and last layers and the biases;
+its Newton-Schulz iteration runs in float32 on a CPU (see :class:`Muon`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,58 @@ import torch
 from torch import nn
 
 OPTIMIZERS = ("adam", "radam", "muon")
+
+
+def newton_schulz(update: torch.Tensor, coefficients: tuple[float, float, float], steps: int, eps: float,
+                  dtype: torch.dtype) -> torch.Tensor:
+    """torch.optim.Muon's quintic Newton-Schulz orthogonalisation of a matrix ``[A, B]``, in ``dtype``."""
+    a, b, c = coefficients
+    x = update.to(dtype)
+    tall = update.size(0) > update.size(1)
+    if tall:
+        x = x.T
+    x = x / x.norm().clamp(min=eps)  # spectral norm at most 1
+    for _ in range(steps):
+        gram = x @ x.T
+        x = torch.addmm(x, torch.addmm(gram, gram, gram, beta=b, alpha=c), x, beta=a)
+    return x.T if tall else x
+
+
+class Muon(torch.optim.Muon):
+    """torch.optim.Muon (same settings, state and update) with its Newton-Schulz iteration in float32
+    on a CPU and in bfloat16, as torch's, on a GPU.
+
+    torch's always runs it in bfloat16. A CPU without bfloat16 matrix instructions (AMD Zen 3, for one)
+    emulates those products: there each 256 x 256 one took ~10 ms against ~0.3 ms in float32, and the
+    ``cpu`` preset's iterations fell from ~4 to 0.8 a second, nine tenths of the time in the optimiser.
+    """
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            params, grads, bufs = [], [], []
+            self._init_group(group, params, grads, bufs)
+            lr, momentum = float(group["lr"]), group["momentum"]
+            for param, grad, buf in zip(params, grads, bufs, strict=True):
+                buf.lerp_(grad, 1 - momentum)
+                update = grad.lerp(buf, momentum) if group["nesterov"] else buf
+                dtype = torch.bfloat16 if param.is_cuda else torch.float32
+                update = newton_schulz(update, group["ns_coefficients"], group["ns_steps"], group["eps"], dtype)
+                param.mul_(1 - lr * group["weight_decay"])
+                param.add_(update, alpha=-lr * _muon_lr_ratio(group["adjust_lr_fn"], param.shape))
+        return loss
+
+
+def _muon_lr_ratio(adjust_lr_fn: str | None, shape: torch.Size) -> float:
+    """torch.optim.Muon's learning-rate scale of a matrix ``[A, B]``."""
+    rows, cols = shape[:2]
+    if adjust_lr_fn == "match_rms_adamw":
+        return 0.2 * math.sqrt(max(rows, cols))
+    return math.sqrt(max(1, rows / cols))  # "original"
 
 
 class Optimizers:
@@ -69,7 +122,7 @@ def make_optimizer(net: nn.Sequential, name: str, lr: float, betas: tuple[float,
         hidden = [m.weight for m in linears[1:-1] if m.weight.requires_grad]
         ids = {id(p) for p in hidden}
         rest = [p for p in params if id(p) not in ids]
-        parts = ([torch.optim.Muon(hidden, lr=lr, weight_decay=0.0, adjust_lr_fn="match_rms_adamw")] if hidden else [])
+        parts = [Muon(hidden, lr=lr, weight_decay=0.0, adjust_lr_fn="match_rms_adamw")] if hidden else []
         parts.append(torch.optim.Adam(rest, lr=lr, betas=betas))
     return Optimizers(parts)
 

@@ -56,6 +56,36 @@ def test_muon_takes_the_hidden_matrices_and_adam_the_rest():
     assert step_factor(opt) == 1.0
 
 
+@pytest.mark.parametrize("adjust_lr_fn", ["match_rms_adamw", "original"])
+def test_muon_is_torchs_update_with_its_iteration_in_float32(monkeypatch: pytest.MonkeyPatch, adjust_lr_fn: str):
+    """With the Newton-Schulz iteration in bfloat16, our Muon's steps (momentum, Nesterov, learning-rate scale)
+    are torch.optim.Muon's to the bit; in float32 (what it runs on a CPU) they are within bfloat16's rounding of
+    torch's, on a tall and a wide matrix."""
+    from supertrack.learn import optim
+
+    torch.manual_seed(0)
+    weights = [torch.randn(12, 5), torch.randn(5, 12)]
+
+    def run(cls) -> list[torch.Tensor]:
+        ps = [torch.nn.Parameter(w.clone()) for w in weights]
+        opt = cls(ps, lr=0.02, weight_decay=0.01, adjust_lr_fn=adjust_lr_fn)
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(3):
+            for q in ps:
+                q.grad = torch.randn(q.shape, generator=gen)
+            opt.step()
+        return [q.detach() for q in ps]
+
+    theirs = run(torch.optim.Muon)
+    ours = run(optim.Muon)
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.allclose(a, b, atol=2e-3) and not torch.equal(a, b)  # float32 against bfloat16
+    torch_ns = optim.newton_schulz
+    monkeypatch.setattr(optim, "newton_schulz", lambda u, c, n, e, dtype: torch_ns(u, c, n, e, torch.bfloat16))
+    for a, b in zip(run(optim.Muon), theirs, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_state_round_trip_and_learning_rate_scaling():
     torch.manual_seed(0)
     net = mlp(4, 2, NetConfig(3, 8))
