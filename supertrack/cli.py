@@ -381,7 +381,9 @@ def cmd_baseline_ppo(args: argparse.Namespace) -> None:
 
     out, cfg, char, ref = _prepare_run(args, load_yaml, lambda: fresh(args.data or DEFAULT_DATA, args.seed or 0))
     print(f"baseline ppo: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), "
-          f"{cfg.gym.characters} characters x {cfg.steps_per_update} steps an update; run folder {out}", flush=True)
+          f"{cfg.gym.characters} characters x {cfg.rollout_steps} steps an update"
+          + (f" ({cfg.keep_fraction:.0%} of the episodes kept)" if cfg.keep_fraction < 1 else "")
+          + f"; run folder {out}", flush=True)
     trainer = PPOTrainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
     _finish_training(trainer, args, out)
 
@@ -419,7 +421,8 @@ def cmd_bench_learning(args: argparse.Namespace) -> None:
 
     out = args.out or f"runs/learning_{_slug(args.data)}_{args.minutes:g}min"
     result = bench_learning(args.data, args.minutes, args.seeds, out, args.set, args.preset, args.snapshot_minutes,
-                            args.episodes, args.max_seconds, args.first_seed, progress=lambda m: print(m, flush=True))
+                            args.episodes, args.max_seconds, args.first_seed, method=args.method,
+                            progress=lambda m: print(m, flush=True))
     for name, s in result["per_seed"].items():
         curve = ", ".join(f"{p['minutes']:.1f} min {p['normalized_episode_length']:.3f}" for p in s["curve"])
         best = (f"; best.pt (training curve {s['best']['training_curve']:.3f} at {s['best']['minutes']:.1f} min) "
@@ -478,6 +481,8 @@ def _add_learning_parser(bench) -> None:
     bl.add_argument("--seeds", type=int, default=3, help="seeds, trained one after the other (default 3)")
     bl.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     bl.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="training preset (default cpu)")
+    bl.add_argument("--method", default="supertrack", choices=["supertrack", "ppo"],
+                    help="train SuperTrack (`train`) or the PPO baseline (`baseline ppo`) (default supertrack)")
     bl.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting (repeatable)")
     bl.add_argument("--snapshot-minutes", type=float, default=2.5, help="minutes between snapshots (default 2.5)")
     bl.set_defaults(fn=cmd_bench_learning)
@@ -497,7 +502,8 @@ def _add_experiment_parser(sub) -> None:
     xp.add_argument("--data", default=None, help="data spec (default: the experiment's, deepmimic:walk)")
     xp.add_argument("--episodes", type=int, default=32, help="evaluation episodes of each snapshot (default 32)")
     xp.add_argument("--set", action="append", metavar="KEY=VALUE",
-                    help="a setting for every training of the experiment, before each variant's own (repeatable)")
+                    help="a setting for every SuperTrack training of the experiment, before each variant's own (PPO "
+                         "arms take only their own; repeatable)")
     xp.add_argument("--out", default=None, help="folder (default runs/experiment_<name>)")
     xp.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     xp.set_defaults(fn=cmd_experiment)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,13 +53,26 @@ class PPOConfig:
     max_grad_norm: float = 1.0
     calibration_steps: int = 60  # zero-policy control steps whose errors set the reward weights
     threads: int = 2  # torch threads for the networks
+    # The share of gathered episodes that the learner gets (the paper's §5.1.5 drops 70% at random):
+    # each character's episode is kept or dropped when it starts, and an update waits for
+    # ``samples_per_update`` kept samples in expectation (see ``rollout_steps``), so gathering is
+    # 1 / keep_fraction times slower per update, as in the paper.
+    keep_fraction: float = 1.0
     seed: int = 0
     log_every_s: float = 10.0
     checkpoint_every_s: float = 60.0
+    snapshot_every_s: float = 0.0  # keep the policy every N s of the run's wall-clock in snapshots/ (0: off)
 
     @property
     def steps_per_update(self) -> int:
+        """Steps of every character that make one update's ``samples_per_update`` samples."""
         return self.samples_per_update // self.gym.characters
+
+    @property
+    def rollout_steps(self) -> int:
+        """Steps of every character gathered for one update: ``steps_per_update / keep_fraction``,
+        of which the dropped episodes' steps are left out of the update."""
+        return math.ceil(self.steps_per_update / self.keep_fraction - 1e-9)
 
     @property
     def minibatches(self) -> int:
@@ -68,6 +82,8 @@ class PPOConfig:
         if self.samples_per_update % self.gym.characters:
             raise ValueError(f"samples_per_update ({self.samples_per_update}) must be a multiple of "
                              f"gym.characters ({self.gym.characters})")
+        if not 0.0 < self.keep_fraction <= 1.0:
+            raise ValueError(f"keep_fraction ({self.keep_fraction}) must be in (0, 1]")
         if self.samples_per_update % self.batch:
             raise ValueError(f"samples_per_update ({self.samples_per_update}) must be a multiple of "
                              f"batch ({self.batch})")

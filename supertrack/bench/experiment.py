@@ -30,10 +30,12 @@ from supertrack.errors import SupertrackError
 
 @dataclass(frozen=True)
 class Variant:
-    """One arm of an experiment: a label and the ``--set`` settings that make it."""
+    """One arm of an experiment: a label, the ``--set`` settings that make it, and what trains it
+    (``train``, or ``baseline ppo`` for a PPO arm)."""
 
     label: str
     sets: tuple[str, ...] = ()
+    method: str = "supertrack"
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,9 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                               Variant("lag 100", ("policy_lag=100",))),
                "Fig. 11: SuperTrack learns as fast with the gym's policy 15 or 100 updates old as with 1."),
     Experiment("episode-drop", (Variant("keep 100%", ("keep_fraction=1.0",)),
-                                Variant("keep 30%", ("keep_fraction=0.3",))),
+                                Variant("keep 30%", ("keep_fraction=0.3",)),
+                                Variant("PPO keep 100%", ("keep_fraction=1.0",), "ppo"),
+                                Variant("PPO keep 30%", ("keep_fraction=0.3",), "ppo")),
                "Fig. 11: keeping 30% of the gathered episodes barely slows SuperTrack (PPO learns 2x slower)."),
     Experiment("seeds", (Variant("cpu preset"),),
                "Fig. 9: training is stable across seeds.", seeds=3, minutes=7.5),
@@ -149,7 +153,8 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
                    data: str | None = None, episodes: int = 32, sets: list[str] | None = None,
                    progress=print) -> dict:
     """Run experiment ``name`` (see :data:`EXPERIMENTS`) into ``out``; returns what ``NAME.json`` holds.
-    ``sets``: settings for every training of it (before each variant's own), e.g. smaller networks."""
+    ``sets``: settings for every SuperTrack training of it (before each variant's own), e.g. smaller
+    networks; a PPO arm takes its own settings only (the two configurations have other keys)."""
     if name not in EXPERIMENTS:
         raise SupertrackError(f"unknown experiment {name!r}; known: {list(EXPERIMENTS)}")
     exp = EXPERIMENTS[name]
@@ -173,15 +178,15 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
                          "zero_shot": _zero_shot(base, data, episodes, out / "zero_shot.json", progress)}
     results = {}
     for i, v in enumerate(exp.variants):
-        sets = common + [item.replace("{base}", str(base)) for item in v.sets]
+        sets = (common if v.method == "supertrack" else []) + [item.replace("{base}", str(base)) for item in v.sets]
         progress(f"[{name}] variant {i + 1} of {len(exp.variants)}: {v.label} ({' '.join(sets) or 'defaults'}), "
-                 f"{seeds} seed(s) x {minutes:g} min on {data}")
+                 f"{seeds} seed(s) x {minutes:g} min on {data}" + (" (PPO)" if v.method == "ppo" else ""))
         res = bench_learning(data, minutes, seeds, out / _folder(v.label), sets,
                              snapshot_minutes=min(exp.snapshot_minutes, minutes), episodes=episodes,
-                             progress=progress)
+                             method=v.method, progress=progress)
         finals = {seed: s["final"] for seed, s in res["per_seed"].items()}  # each seed's last checkpoint
         results[v.label] = {
-            "sets": sets, "folder": str(out / _folder(v.label)), "summary": res["summary"],
+            "sets": sets, "method": v.method, "folder": str(out / _folder(v.label)), "summary": res["summary"],
             "final": median_and_worst(list(finals.values())),
             "minutes_to_0.5_median": res["minutes_to_0.5_median"],
             "minutes_to_0.95_median": res["minutes_to_0.95_median"],

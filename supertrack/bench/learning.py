@@ -13,6 +13,9 @@ minutes after the resume include a second compile and the refill of the buffer (
 saved). A seed's folder whose ``config.yaml`` is not what this benchmark would train (another
 preset, another ``--set``, a preset that has changed since) is an error that names the settings,
 never reused as if it were current.
+
+``method="ppo"`` does the same with ``supertrack baseline ppo`` (its one configuration, Table 3,
+with ``--set``; no preset): the PPO arms of an experiment get the same snapshots and evaluations.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import shutil
 import statistics
 from pathlib import Path
 
+from supertrack.baseline import config as ppo_config
 from supertrack.bench.compare import _cli, _last_json, _start, _stream, check_settings
 from supertrack.bench.machine import machine_info
 from supertrack.errors import SupertrackError
@@ -32,6 +36,7 @@ from supertrack.learn import checkpoint, config
 THRESHOLDS = (0.5, 0.95)
 HIGHER_IS_BETTER = ("normalized_episode_length", "survival_10s", "survival_60s")
 LOWER_IS_BETTER = ("pos_err_l_m", "rot_err_rad")
+METHODS = ("supertrack", "ppo")
 
 
 def figures(ev: dict) -> dict:
@@ -67,16 +72,16 @@ def median_and_worst(points: list[dict]) -> dict:
     return row
 
 
-def _trained_minutes(run: Path, wanted: config.TrainConfig) -> float | None:
+def _trained_minutes(run: Path, wanted, load=config.load_yaml) -> float | None:
     """The minutes of training that ``run`` holds (``None``: no checkpoint, nothing to continue);
-    an error when its ``config.yaml`` is not ``wanted``."""
+    an error when its ``config.yaml`` (read by ``load``) is not ``wanted``."""
     ckpt = run / checkpoint.CHECKPOINT
     if not ckpt.exists():
         return None
     saved = run / "config.yaml"
     if not saved.exists():
         raise SupertrackError(f"{run} holds a checkpoint but no config.yaml: remove it, or pass another --out")
-    check_settings(run, config.load_yaml(saved), wanted)
+    check_settings(run, load(saved), wanted)
     return float(checkpoint.load(ckpt)["seconds"]) / 60.0
 
 
@@ -86,9 +91,7 @@ def _keep_as_snapshot(run: Path, minutes: float) -> None:
     snapshots = run / "snapshots"
     if any(abs(float(checkpoint.load(p)["minutes"]) - minutes) <= 0.1 for p in snapshots.glob("*.pt")):
         return
-    snapshots.mkdir(exist_ok=True)
-    state = checkpoint.load(run / checkpoint.CHECKPOINT)
-    checkpoint.save_atomic({**checkpoint.networks(state), "minutes": minutes}, snapshots / f"{minutes:06.2f}min.pt")
+    checkpoint.save_snapshot(run, checkpoint.networks(checkpoint.load(run / checkpoint.CHECKPOINT)), minutes)
 
 
 def _points(run: Path) -> list[tuple[str, float]]:
@@ -132,10 +135,18 @@ def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_sec
 
 def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets: list[str] | None = None,
                    preset: str = "cpu", snapshot_minutes: float = 2.5, episodes: int = 32,
-                   max_seconds: float = 60.0, first_seed: int = 0, progress=print) -> dict:
+                   max_seconds: float = 60.0, first_seed: int = 0, method: str = "supertrack",
+                   progress=print) -> dict:
     """Train ``seeds`` seeds for ``minutes`` each and evaluate every snapshot; see the module doc."""
     if seeds < 1 or minutes <= 0 or snapshot_minutes <= 0:
         raise SupertrackError("bench learning needs --seeds >= 1, --minutes > 0 and --snapshot-minutes > 0")
+    if method not in METHODS:
+        raise SupertrackError(f"bench learning: unknown method {method!r}; known: {list(METHODS)}")
+    if method == "ppo" and preset != "cpu":
+        raise SupertrackError("bench learning: the PPO baseline has one configuration (Table 3); --preset is "
+                              "SuperTrack's")
+    ppo = method == "ppo"
+    trainer = ("baseline", "ppo") if ppo else ("train",)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sets = list(sets or [])
@@ -146,10 +157,11 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
         run = out / f"seed{seed}"
         snapshot_set = f"snapshot_every_s={60.0 * snapshot_minutes}"
         try:
-            wanted = config.apply_overrides(config.fresh(preset, data, seed), [snapshot_set, *sets])
+            fresh = ppo_config.fresh(data, seed) if ppo else config.fresh(preset, data, seed)
+            wanted = config.apply_overrides(fresh, [snapshot_set, *sets])
         except ValueError as e:
             raise SupertrackError(str(e)) from None
-        done = _trained_minutes(run, wanted)
+        done = _trained_minutes(run, wanted, ppo_config.load_yaml if ppo else config.load_yaml)
         if done is not None and done >= minutes - 1.0 / 60:
             progress(f"[seed{seed}] already trained for {minutes:g} min ({run}); not training again")
         else:
@@ -157,15 +169,15 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
                 if run.exists():
                     progress(f"[seed{seed}] {run} holds no checkpoint: starting it again")
                     shutil.rmtree(run)
-                cmd = _cli("train", "--data", data, "--preset", preset, "--minutes", str(minutes), "--seed",
-                           str(seed), "--out", str(run), "--set", snapshot_set,
+                cmd = _cli(*trainer, "--data", data, *(() if ppo else ("--preset", preset)), "--minutes",
+                           str(minutes), "--seed", str(seed), "--out", str(run), "--set", snapshot_set,
                            *[a for s in sets for a in ("--set", s)], "--json")
             else:
                 progress(f"[seed{seed}] {run} holds {done:.2f} of the {minutes:g} min: continuing it (--resume)")
                 _keep_as_snapshot(run, done)
                 for stale in ("checkpoint.json", "best.json"):  # the evaluations of networks about to change
                     (run / "evals" / stale).unlink(missing_ok=True)
-                cmd = _cli("train", "--out", str(run), "--resume", "--minutes", f"{minutes - done:.4f}", "--json")
+                cmd = _cli(*trainer, "--out", str(run), "--resume", "--minutes", f"{minutes - done:.4f}", "--json")
             progress(f"[seed{seed}] {' '.join(cmd[2:])}")
             _stream(_start(cmd), f"[seed{seed}]", progress)
         iterations[f"seed{seed}"] = int(checkpoint.load(run / checkpoint.CHECKPOINT)["iteration"])
@@ -184,10 +196,11 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
     reached = {t: [s[f"minutes_to_{t}"] for s in per_seed.values()] for t in THRESHOLDS}
     from supertrack.eval.plots import plot_learning
 
-    png = plot_learning(curves, out / "learning.png", f"{data}, preset {preset}" + (f", {' '.join(sets)}" if sets
-                                                                                     else ""))
+    title = f"{data}, " + ("PPO" if ppo else f"preset {preset}") + (f", {' '.join(sets)}" if sets else "")
+    png = plot_learning(curves, out / "learning.png", title)
     result = {
-        "benchmark": "learning", "data": data, "preset": preset, "sets": sets, "minutes": minutes, "seeds": seeds,
+        "benchmark": "learning", "method": method, "data": data, "preset": None if ppo else preset, "sets": sets,
+        "minutes": minutes, "seeds": seeds,
         "eval": {"episodes": episodes, "max_seconds": max_seconds, "deterministic": True},
         "per_seed": per_seed,
         "summary": summarise(curves, snapshot_minutes),

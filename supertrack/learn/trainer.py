@@ -143,9 +143,7 @@ class Trainer:
         if self.state:
             self._restore(self.state)
         self.buffer = Buffer(cfg.buffer_frames, character.num_bodies, character.num_joints, seed=cfg.seed)
-        self.snapshots = self.out / "snapshots"
-        self._next_snapshot_s = (self.seconds_before // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s \
-            if cfg.snapshot_every_s > 0 else 0.0
+        self.snapshot_clock = checkpoint.SnapshotClock(cfg.snapshot_every_s, self.seconds_before)
         self.gym = Gym(character, reference, cfg.gym)
         given = self.iteration or (cfg.init_from and "policy" in INIT_PARTS[cfg.init_parts])  # else: the zero policy
         self.collector = Collector(self.gym, self.models.policy if given else None, cfg.policy.sigma,
@@ -254,10 +252,7 @@ class Trainer:
     def snapshot(self, minutes: float) -> Path:
         """Keep the networks as they are now in ``snapshots/<minutes>min.pt`` (a checkpoint that
         ``supertrack eval RUN --checkpoint`` takes; no optimiser state)."""
-        self.snapshots.mkdir(exist_ok=True)
-        path = self.snapshots / f"{minutes:06.2f}min.pt"
-        checkpoint.save_atomic({**self._networks(), "minutes": minutes}, path)
-        return path
+        return checkpoint.save_snapshot(self.out, self._networks(), minutes)
 
     # -- steps --------------------------------------------------------------------------------
     def _autocast(self):
@@ -437,9 +432,8 @@ class Trainer:
         self.iteration += 1
         if self.iteration % max(1, cfg.policy_lag) == 0:
             self.collector.update_policy(self.models.policy, self.iteration)
-        if cfg.snapshot_every_s > 0 and self.seconds >= self._next_snapshot_s:  # the run's time, resumes included
+        if self.snapshot_clock.due(self.seconds):  # the run's time, resumes included
             self.snapshot(self.seconds / 60.0)
-            self._next_snapshot_s = (self.seconds // cfg.snapshot_every_s + 1) * cfg.snapshot_every_s
         return terms
 
     def close(self) -> None:

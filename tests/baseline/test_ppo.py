@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from tensordict import TensorDict
 
 from supertrack.baseline.config import PPOConfig, from_dict, is_ppo
-from supertrack.baseline.ppo import PPOTrainer, build_policy, copy_actor_into
+from supertrack.baseline.ppo import KeptStorage, PPOTrainer, build_policy, copy_actor_into
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
@@ -116,3 +117,66 @@ def test_config_round_trips():
     assert from_dict(to_dict(cfg)) == cfg and is_ppo(to_dict(cfg))
     assert (cfg.policy.lr, cfg.critic.lr, cfg.policy.noise, cfg.batch) == (1e-4, 1e-3, 0.2, 512)
     assert (cfg.policy.net.layers, cfg.policy.net.units, cfg.critic.net.layers) == (2, 256, 2)
+
+
+def test_kept_storage_minibatches_hold_the_kept_transitions_only():
+    """With some transitions of a [T=4, N=3] rollout dropped, every epoch's minibatches together hold each kept
+    transition once and no dropped one, their advantages normalised over the kept alone; with all kept it is
+    rsl_rl's storage."""
+    T, N = 4, 3
+    obs = TensorDict({"policy": torch.zeros(N, 1)}, batch_size=[N])
+    st = KeptStorage("rl", N, T, obs, [2], "cpu")
+    st.observations["policy"][:] = torch.arange(T * N, dtype=torch.float32).reshape(T, N, 1)  # each its index
+    st.returns[:] = torch.arange(T * N, dtype=torch.float32).reshape(T, N, 1) ** 2
+    st.values[:] = 1.0
+    st.distribution_params = (torch.zeros(T, N, 2), torch.ones(T, N, 2))
+    st.kept[:] = torch.tensor([[1, 0, 1]] * 2 + [[0, 1, 1]] * 2, dtype=torch.bool)  # episodes change at t = 2
+    kept_ids = sorted(int(i) for i in st.kept.flatten().nonzero())
+    batches = list(st.mini_batch_generator(num_mini_batches=2, num_epochs=2))
+    assert len(batches) == 4
+    for epoch in (batches[:2], batches[2:]):
+        ids = sorted(int(i) for b in epoch for i in b.observations["policy"].flatten())
+        assert ids == kept_ids
+        adv = torch.cat([b.advantages for b in epoch])
+        raw = torch.cat([b.returns - b.values for b in epoch])
+        assert torch.allclose(adv, (raw - raw.mean()) / (raw.std() + 1e-8))
+    st.kept[:] = True
+    assert len([int(i) for b in list(st.mini_batch_generator(2, 1)) for i in b.observations["policy"].flatten()]) \
+        == T * N
+
+
+def test_keep_fraction_drops_whole_episodes(character: Character, reference: Reference, tmp_path: Path):
+    """keep_fraction 0.5: the rollout is twice as long (16 -> 32 steps), each character's flag changes only where
+    an episode ended, about half the episodes are kept, and the share reaches metrics.jsonl."""
+    cfg = tiny_config()
+    cfg.keep_fraction = 0.5
+    tr = PPOTrainer(cfg, character, reference, tmp_path, progress=lambda m: None)
+    assert (cfg.steps_per_update, cfg.rollout_steps, tr.alg.storage.num_transitions_per_env) == (16, 32, 32)
+    result = tr.run(iterations=3)
+    assert result["samples"] == 3 * 8 * 32
+    st = tr.alg.storage
+    kept, dones = st.kept, st.dones.view(st.num_transitions_per_env, -1).bool()
+    changed = kept[1:] != kept[:-1]
+    assert not (changed & ~dones[:-1]).any(), "a flag changed inside an episode"
+    share = tr._draw_kept(20000).float().mean()
+    assert abs(float(share) - 0.5) < 0.02
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert 0.0 <= rows[-1]["ppo/kept_share"] <= 1.0
+    cfg.keep_fraction = 0.0
+    with pytest.raises(SupertrackError, match=r"keep_fraction \(0.0\) must be in \(0, 1\]"):
+        PPOTrainer(cfg, character, reference, tmp_path / "bad")
+
+
+def test_snapshots_keep_the_policy_without_the_optimiser(character: Character, reference: Reference,
+                                                        tmp_path: Path):
+    """snapshot_every_s: the run keeps snapshots/<minutes>min.pt with the deterministic policy (what eval
+    loads), not rsl_rl's optimiser state."""
+    cfg = tiny_config()
+    cfg.snapshot_every_s = 1e-3  # every iteration
+    tr = PPOTrainer(cfg, character, reference, tmp_path, progress=lambda m: None)
+    tr.run(iterations=6)
+    snaps = sorted((tmp_path / "snapshots").glob("*.pt"))
+    assert snaps, "no snapshot written"
+    st = checkpoint.load(snaps[-1])
+    assert {"policy", "iteration", "samples", "minutes", "algorithm"} <= set(st) and "rsl_rl" not in st
+    build_policy(cfg, character, fit_stats(reference, character).state).load_state_dict(st["policy"])

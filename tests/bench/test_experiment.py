@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from test_learning import FakeProcess
 
+from supertrack.baseline import config as ppo_config
 from supertrack.bench import experiment as xp
 from supertrack.bench import learning as bl
 from supertrack.errors import SupertrackError
@@ -49,11 +50,26 @@ def test_each_variant_trains_with_its_settings(calls: list[list[str]], tmp_path:
 
 
 def test_every_experiments_settings_are_real_settings():
-    """Each variant's --set items apply to the cpu preset (a typo would only fail an hour into a run)."""
+    """Each variant's --set items apply to the cpu preset, or a PPO arm's to the PPO configuration (a typo
+    would only fail an hour into a run)."""
     for exp in xp.EXPERIMENTS.values():
         assert (exp.variants or exp.kind == "compare") and exp.claim
         for v in exp.variants:
-            apply_overrides(preset("cpu"), list(v.sets))
+            assert v.method in ("supertrack", "ppo")
+            apply_overrides(ppo_config.fresh(exp.data, 0) if v.method == "ppo" else preset("cpu"), list(v.sets))
+
+
+def test_episode_drop_runs_ppo_arms_with_baseline_ppo(calls: list[list[str]], tmp_path: Path):
+    """episode-drop: SuperTrack and PPO, each keeping 100% and 30% of the episodes; the experiment's --set goes to
+    the SuperTrack arms only (PPO's configuration has other keys)."""
+    result = xp.run_experiment("episode-drop", tmp_path, minutes=2, sets=["policy.net.units=64"],
+                               progress=lambda m: None)
+    trains = [c for c in calls if c[3] in ("train", "baseline")]
+    assert [c[3] for c in trains] == ["train", "train", "baseline", "baseline"]
+    assert ["keep_fraction=0.3" in c for c in trains] == [False, True, False, True]
+    assert ["policy.net.units=64" in c for c in trains] == [True, True, False, False]
+    assert [v["method"] for v in result["variants"].values()] == ["supertrack", "supertrack", "ppo", "ppo"]
+    assert trains[3][trains[3].index("--out") + 1] == str(tmp_path / "PPO_keep_30" / "seed0")
 
 
 def test_an_unknown_experiment_lists_the_known(tmp_path: Path):

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from supertrack.baseline import config as ppo_config
 from supertrack.bench import compare as cmp
 from supertrack.bench import learning as bl
 from supertrack.errors import SupertrackError
@@ -16,7 +17,8 @@ from supertrack.learn import config
 
 
 class FakeProcess:
-    """``train`` writes a checkpoint, snapshots at 1, 2, 3 minutes and a best.pt of 1.5 minutes; ``eval`` prints
+    """``train`` (and ``baseline ppo``, alike) writes a checkpoint, snapshots at 1, 2, 3 minutes and a best.pt
+    of 1.5 minutes; ``eval`` prints
     figures that grow with the snapshot's minutes, faster for higher seeds (seed s: episode length =
     minutes x (s + 1) / 4, capped at 1)."""
 
@@ -25,7 +27,8 @@ class FakeProcess:
         self.args = cmd
         self.returncode = 0
         args = cmd[3:]
-        if args[0] == "train":
+        ppo = args[:2] == ["baseline", "ppo"]
+        if args[0] == "train" or ppo:
             out = Path(args[args.index("--out") + 1])
             minutes = float(args[args.index("--minutes") + 1])
             (out / "snapshots").mkdir(parents=True, exist_ok=True)
@@ -34,8 +37,9 @@ class FakeProcess:
                 before = float(torch.load(out / "checkpoint.pt")["seconds"]) / 60
             else:  # the config.yaml that train writes
                 sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
-                cfg = config.fresh(args[args.index("--preset") + 1], args[args.index("--data") + 1],
-                                   int(args[args.index("--seed") + 1]))
+                data, seed = args[args.index("--data") + 1], int(args[args.index("--seed") + 1])
+                cfg = ppo_config.fresh(data, seed) if ppo else config.fresh(args[args.index("--preset") + 1], data,
+                                                                            seed)
                 config.save_yaml(config.apply_overrides(cfg, sets), out / "config.yaml")
             for m in (1.0, 2.0, 3.0):
                 if before < m < before + minutes:
@@ -156,6 +160,30 @@ def test_a_run_of_other_settings_is_an_error_not_reused(calls: list[list[str]], 
     assert calls == []
     with pytest.raises(SupertrackError, match="unknown setting 'policy.nope'"):
         bl.bench_learning("deepmimic:walk", 2, 1, tmp_path / "other", sets=["policy.nope=1"], progress=lambda m: None)
+
+
+def test_ppo_seeds_train_with_baseline_ppo(calls: list[list[str]], tmp_path: Path):
+    """method="ppo": each seed is `baseline ppo` (no --preset) with the snapshot cadence and the settings, its
+    snapshots are evaluated alike, and a resume continues it with `baseline ppo --resume`; a folder of PPO
+    settings is checked against the PPO configuration."""
+    result = bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, sets=["keep_fraction=0.3"], snapshot_minutes=1,
+                               method="ppo", progress=lambda m: None)
+    train = calls[0]
+    assert train[3:5] == ["baseline", "ppo"] and "--preset" not in train
+    assert "snapshot_every_s=60.0" in train and "keep_fraction=0.3" in train
+    assert [c[3] for c in calls[1:]] == ["eval"] * 3
+    assert result["method"] == "ppo" and result["preset"] is None
+    calls.clear()
+    bl.bench_learning("deepmimic:walk", 4, 1, tmp_path, sets=["keep_fraction=0.3"], snapshot_minutes=1,
+                      method="ppo", progress=lambda m: None)
+    assert calls[0][3:] == ["baseline", "ppo", "--out", str(tmp_path / "seed0"), "--resume", "--minutes", "1.9917",
+                            "--json"]
+    with pytest.raises(SupertrackError, match=r"keep_fraction: 0\.3 -> 1\.0"):
+        bl.bench_learning("deepmimic:walk", 4, 1, tmp_path, snapshot_minutes=1, method="ppo", progress=lambda m: None)
+    with pytest.raises(SupertrackError, match="one configuration"):
+        bl.bench_learning("deepmimic:walk", 4, 1, tmp_path / "x", preset="paper", method="ppo")
+    with pytest.raises(SupertrackError, match="unknown method 'sac'"):
+        bl.bench_learning("deepmimic:walk", 4, 1, tmp_path / "x", method="sac")
 
 
 def test_a_seed_that_never_gets_there_has_no_minutes():
