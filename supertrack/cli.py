@@ -201,9 +201,10 @@ def cmd_eval(args: argparse.Namespace) -> None:
         db = load_database(args.data or DEFAULT_DATA)
         char = get_character("auto", db)
         ref, gym_cfg, policy, name = build_reference(db.clips, char, db.weights), GymConfig(), zero_policy, "zero"
+        tags = db.tags
     else:
         run = open_run(args.run, args.data, getattr(args, "checkpoint", None))
-        char, ref, gym_cfg, note = run.character, run.reference, run.config.gym, run.data_note
+        char, ref, gym_cfg, note, tags = run.character, run.reference, run.config.gym, run.data_note, run.tags
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
     if note:
         print(f"note: {note}", flush=True)
@@ -212,7 +213,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
     if args.per_clip:
         print(f"eval: {name} policy on each of {len(ref.names)} clips alone, {args.episodes} episodes each, up to "
               f"{args.max_seconds:.0f} s", flush=True)
-        result = {**head, **evaluate_per_clip(char, ref, policy, gym_cfg, cfg, progress=lambda m: print(m, flush=True))}
+        result = {**head, **evaluate_per_clip(char, ref, policy, gym_cfg, cfg, progress=lambda m: print(m, flush=True),
+                                              tags=tags)}
     else:
         print(f"eval: {name} policy on {_clip_names(ref.names)}, {args.episodes} episodes, up to "
               f"{args.max_seconds:.0f} s", flush=True)
@@ -220,6 +222,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
     if args.run is not None and not args.no_plots:
         _eval_plots(result, args, name)
     if args.per_clip:
+        for tag, row in result["per_tag"].items():
+            print(f"tag {tag:<24} ({row['clips']} clips) {per_clip_line(row)}")
         print(f"overall (weighted by clip duration): {per_clip_line(result['overall'])}")
         if args.json:
             _print_json(result)

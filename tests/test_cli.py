@@ -124,19 +124,29 @@ TINY_TRAIN = ["compile=false", "gym.compile=false", "gym.characters=8", "world_m
 
 @pytest.mark.skipif(not LAFAN1.exists(), reason="needs the shared LaFAN1 takes")
 def test_a_library_run_evaluates_per_clip_and_on_other_takes(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
-    """Train on two LaFAN1 takes (cut with #seconds=), then `eval --per-clip --json` reports each take and the
-    weighted overall and writes per_clip.png; `--data` with another take of the same skeleton says so (and
-    keeps the run's own plot names); `--checkpoint best` before a best.pt exists is one clear error."""
+    """Train on three spans of two LaFAN1 takes (cut with #seconds=), then `eval --per-clip --json` reports each
+    span, the weighted overall and the tags two of them share, and writes per_clip.png; `--data` with another
+    take of the same skeleton says so (and keeps the run's own plot names); `--checkpoint best` before a best.pt
+    exists is one clear error."""
     run = tmp_path / "run"
-    takes = [f"{LAFAN1 / 'walk4_subject1.bvh'}#seconds=0-6", f"{LAFAN1 / 'dance1_subject1.bvh'}#seconds=10-12"]
+    takes = [f"{LAFAN1 / 'walk4_subject1.bvh'}#seconds=0-6", f"{LAFAN1 / 'dance1_subject1.bvh'}#seconds=10-12",
+             f"{LAFAN1 / 'walk4_subject1.bvh'}#seconds=6-7#tag=Mine"]
     assert main(["train", "--data", *takes, "--iterations", "2", "--out", str(run),
                  *[a for s in TINY_TRAIN for a in ("--set", s)]]) == 0
     capsys.readouterr()
     assert main(["eval", str(run), "--per-clip", "--episodes", "2", "--max-seconds", "1", "--json"]) == 0
-    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert [r["clip"] for r in res["per_clip"]] == ["walk4_subject1[0-6s]", "dance1_subject1[10-12s]"]
+    out = capsys.readouterr().out
+    res = json.loads(out.strip().splitlines()[-1])
+    assert [r["clip"] for r in res["per_clip"]] == ["walk4_subject1[0-6s]", "dance1_subject1[10-12s]",
+                                                    "walk4_subject1[6-7s]"]
     w = [r["weight"] for r in res["per_clip"]]
-    assert w == pytest.approx([6.0, 2.0], abs=0.02)
+    assert w == pytest.approx([6.0, 2.0, 1.0], abs=0.02)
+    # walk and walk4 are two of the three spans' (mine and dance one's: their rows; lafan1 all three: overall).
+    assert set(res["per_tag"]) == {"walk", "walk4", "walk4_subject1"} and res["per_tag"]["walk"]["clips"] == 2
+    walk = [r for r in res["per_clip"] if r["clip"].startswith("walk")]
+    assert res["per_tag"]["walk"]["normalized_episode_length"] == pytest.approx(
+        (6 * walk[0]["normalized_episode_length"] + walk[1]["normalized_episode_length"]) / 7, abs=2e-3)
+    assert "tag walk " in out
     expected = sum(wi * r["normalized_episode_length"] for wi, r in zip(w, res["per_clip"], strict=True)) / sum(w)
     assert res["overall"]["normalized_episode_length"] == pytest.approx(expected, abs=1e-3)
     assert Path(res["per_clip_png"]) == run / "per_clip.png" and (run / "per_clip.png").stat().st_size > 0

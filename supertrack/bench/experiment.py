@@ -136,7 +136,8 @@ def _compare_per_clip(exp: Experiment, out: Path, minutes: float, data: str, epi
     both = compare(data, minutes, 0, out, episodes=episodes, progress=progress)
     per_clip = {m: _cached_run(_cli("eval", str(out / m), "--per-clip", "--episodes", str(episodes), "--max-seconds",
                                     "60", "--no-plots", "--json"), out / f"{m}_per_clip.json", f"{m} per clip",
-                               progress, lambda res: {k: res[k] for k in ("overall", "per_clip")})
+                               progress, lambda res: {k: v for k, v in res.items() if k in ("overall", "per_clip",
+                                                                                            "per_tag")})
                 for m in METHODS}
     png = plot_compare_per_clip({METHODS[m]: r for m, r in per_clip.items()}, out / f"{exp.name}.png",
                                 f"experiment {exp.name}: {data}, {minutes:g} min each", exp.claim)

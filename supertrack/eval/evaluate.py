@@ -110,22 +110,45 @@ PER_CLIP_MEANS = ("normalized_episode_length", "pos_err_w_m", "pos_err_l_m", "ro
 
 
 def evaluate_per_clip(character: Character, reference: Reference, policy: Policy, gym_cfg: GymConfig,
-                      cfg: EvalConfig, progress=None) -> dict:
+                      cfg: EvalConfig, progress=None, tags: list[set[str]] | None = None) -> dict:
     """:func:`evaluate` on each clip alone (``cfg.episodes`` episodes each, restarts within the clip),
     and ``overall``: each figure averaged over the clips by their sampling weights, as training draws
-    its starts."""
+    its starts. With ``tags`` (each clip's, as the database has them), also ``per_tag`` (:func:`per_tag`)."""
     per_clip = []
     for c, name in enumerate(reference.names):
         res = evaluate(character, reference.only(c), policy, gym_cfg, cfg)
         per_clip.append({"clip": name, "weight": float(reference.weights[c]), **res})
         if progress is not None:
             progress(f"  {c + 1:3d}/{len(reference.names)} {name:<32} {per_clip_line(res)}")
-    w = reference.weights.double() / reference.weights.double().sum()
-    overall = {k: round(sum(float(wi) * r[k] for wi, r in zip(w, per_clip, strict=True)), 4) for k in PER_CLIP_MEANS}
-    overall["survival"] = {t: round(sum(float(wi) * r["survival"][t] for wi, r in zip(w, per_clip, strict=True)), 4)
-                           for t in per_clip[0]["survival"]}
-    return {"episodes_per_clip": cfg.episodes, "seed": cfg.seed, "max_seconds": cfg.max_seconds,
-            "overall_weighting": "clip sampling weights (durations)", "overall": overall, "per_clip": per_clip}
+    out = {"episodes_per_clip": cfg.episodes, "seed": cfg.seed, "max_seconds": cfg.max_seconds,
+           "overall_weighting": "clip sampling weights (durations)", "overall": weighted_figures(per_clip),
+           "per_clip": per_clip}
+    if tags is not None:
+        out["per_tag"] = per_tag(per_clip, tags)
+    return out
+
+
+def weighted_figures(rows: list[dict]) -> dict:
+    """The figures of ``rows`` (one a clip, each with its ``weight``) averaged by those weights."""
+    w = [r["weight"] / sum(r["weight"] for r in rows) for r in rows]
+    out = {k: round(sum(wi * r[k] for wi, r in zip(w, rows, strict=True)), 4) for k in PER_CLIP_MEANS}
+    out["survival"] = {t: round(sum(wi * r["survival"][t] for wi, r in zip(w, rows, strict=True)), 4)
+                       for t in rows[0]["survival"]}
+    return out
+
+
+def per_tag(per_clip: list[dict], tags: list[set[str]]) -> dict[str, dict]:
+    """For each tag that two or more clips carry but not all of them (one clip's tag is its own row,
+    and every clip's is ``overall``): how many clips, and their figures averaged by their sampling
+    weights (:func:`weighted_figures`), in the order of the tags' names."""
+    if len(tags) != len(per_clip):
+        raise ValueError(f"{len(tags)} clips' tags for {len(per_clip)} clips")
+    out = {}
+    for tag in sorted(set().union(*tags)):
+        rows = [r for r, t in zip(per_clip, tags, strict=True) if tag in t]
+        if 2 <= len(rows) < len(per_clip):
+            out[tag] = {"clips": len(rows), **weighted_figures(rows)}
+    return out
 
 
 def per_clip_line(res: dict) -> str:

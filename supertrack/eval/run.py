@@ -33,6 +33,7 @@ class Run:
     samples: int
     algorithm: str = "supertrack"
     data_note: str | None = None  # set when the reference is of data the run was not trained on
+    tags: list[set[str]] | None = None  # each clip's tags (the database's), in the reference's order
 
     def world_model(self):
         """The trained world model; a clear error for a PPO run."""
@@ -74,7 +75,7 @@ def open_run(path: str | Path, data: str | list[str] | None = None, weights: str
     models.policy.load_state_dict(state.get("policy_ema", state["policy"]))
     models.policy.eval()
     return Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]), algorithm,
-               note)
+               note, db.tags)
 
 
 def checkpoint_file(path: Path, weights: str) -> Path:

@@ -181,7 +181,7 @@ def load_database(spec: str | list[str], units: str | None = None, progress: Pro
     for (_, opts), paths in zip(parsed, named, strict=True):
         for path in paths:
             clip = loaded[path]
-            words = clip_tags(clip, source.kind)
+            words = clip_tags(clip, source.kind) | opts.tags
             if {w.lower() for w in words} & opts.exclude:
                 excluded.append(clip.name)
                 continue

@@ -8,7 +8,9 @@
 - ``#weight=W``: draw reference-state starts from this spec's clips ``W`` times as often per second
   of motion as from the others (the default draws every second of every clip alike); after
   ``deepmimic:``, ``NAME*W`` weighs one clip of the list, e.g. ``deepmimic:walk*10,run,jump``
-  (a clip named twice keeps its first weight).
+  (a clip named twice keeps its first weight);
+- ``#tag=NAME,NAME``: give this spec's clips these tags too (in lower case), for ``#exclude=`` and
+  for the figures per tag of ``eval --per-clip``, e.g. ``deepmimic:walk,run#tag=locomotion``.
 
 They may be given in any order: ``lafan1#exclude=ground#seconds=5-``. The options travel with the
 spec string, so a run's ``config.yaml`` keeps them and every later command reads the same clips.
@@ -23,19 +25,21 @@ from dataclasses import dataclass
 
 from supertrack.errors import SupertrackError
 
-KEYS = ("exclude", "seconds", "weight")
+KEYS = ("exclude", "seconds", "weight", "tag")
 _SCHEME = "deepmimic:"
 _WEIGHTED = re.compile(r"^(?P<name>[^*]+)\*(?P<weight>[^*]+)$")  # NAME*W in a deepmimic: list
 
 
 @dataclass(frozen=True)
 class SpecOptions:
-    """What follows a spec's ``#``: tags to leave out, and a span of seconds (``end`` None: to the end)."""
+    """What follows a spec's ``#``: tags to leave out, a span of seconds (``end`` None: to the end), a
+    weight, and tags to add."""
 
     exclude: frozenset[str] = frozenset()
     start_s: float = 0.0
     end_s: float | None = None
     weight: float = 1.0  # of the starts drawn per second of these clips, against the others'
+    tags: frozenset[str] = frozenset()
 
     @property
     def cut(self) -> bool:
@@ -47,6 +51,7 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
     """``(spec without its options, the options)``; SupertrackError naming the bad part otherwise."""
     base, *parts = spec.split("#")
     exclude: set[str] = set()
+    tags: set[str] = set()
     span: tuple[float, float | None] = (0.0, None)
     weight = 1.0
     seen = set()
@@ -59,15 +64,16 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
         if key in seen:
             raise SupertrackError(f"data spec '{spec}': #{key}= is given twice")
         seen.add(key)
-        if key == "exclude":
-            exclude = {t.strip().lower() for t in value.split(",") if t.strip()}  # tags match in any case
-            if not exclude:
-                raise SupertrackError(f"data spec '{spec}': #exclude= names no tag")
+        if key in ("exclude", "tag"):
+            named = {t.strip().lower() for t in value.split(",") if t.strip()}  # tags match in any case
+            if not named:
+                raise SupertrackError(f"data spec '{spec}': #{key}= names no tag")
+            exclude, tags = (named, tags) if key == "exclude" else (exclude, named)
         elif key == "weight":
             weight = _weight(spec, f"#weight={value}", value)
         else:
             span = _seconds(spec, value)
-    return base.strip(), SpecOptions(frozenset(exclude), *span, weight)
+    return base.strip(), SpecOptions(frozenset(exclude), *span, weight, frozenset(tags))
 
 
 def split_weighted(spec: str) -> list[tuple[str, SpecOptions]]:

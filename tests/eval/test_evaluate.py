@@ -95,3 +95,24 @@ def test_per_clip_is_each_clip_alone_and_a_weighted_overall(character: Character
     for key in ("normalized_episode_length", "rot_err_rad", "pos_err_l_m"):
         assert res["overall"][key] == pytest.approx(0.75 * a[key] + 0.25 * b[key], abs=1e-4)
     assert res["overall"]["survival"] == {"5s": 0.0}
+
+
+def test_per_tag_averages_the_clips_of_each_shared_tag():
+    """per_tag: a tag of two of three clips is their weighted mean (weights 3 and 1); a tag of one clip (its row)
+    or of all three (overall) is left out; tags that do not match the clips are an error."""
+    from supertrack.eval.evaluate import PER_CLIP_MEANS, per_tag
+
+    def row(name: str, weight: float, value: float) -> dict:
+        return {"clip": name, "weight": weight, **{k: value for k in PER_CLIP_MEANS},
+                "survival": {"10s": value, "60s": value / 2}}
+
+    rows = [row("walk1_subject1", 3.0, 1.0), row("walk3_subject2", 1.0, 0.6), row("dance1_subject1", 2.0, 0.2)]
+    tags = [{"lafan1", "walk", "subject1"}, {"lafan1", "walk", "subject2"}, {"lafan1", "dance", "subject1"}]
+    got = per_tag(rows, tags)
+    assert list(got) == ["subject1", "walk"]
+    assert got["walk"]["clips"] == 2
+    assert got["walk"]["normalized_episode_length"] == pytest.approx(0.75 * 1.0 + 0.25 * 0.6)
+    assert got["walk"]["survival"] == {"10s": pytest.approx(0.9), "60s": pytest.approx(0.45)}
+    assert got["subject1"]["rot_err_rad"] == pytest.approx(0.6 * 1.0 + 0.4 * 0.2)
+    with pytest.raises(ValueError, match="2 clips' tags for 3 clips"):
+        per_tag(rows, tags[:2])

@@ -140,6 +140,12 @@ def test_exclude_leaves_out_tagged_clips(tmp_path: Path):
     assert [c.name for c in db.clips] == ["walk1_subject1"]
     with pytest.raises(SupertrackError, match=r"leaves no clip.*'ground'"):
         load_database(f"{tmp_path / 'takes'}#exclude=takes", progress=quiet)
+    # #tag= adds tags of the user's own to that spec's clips, which #exclude= then finds as well.
+    db = load_database([f"{tmp_path / 'takes' / 'walk1_subject1.bvh'}#tag=Loco",
+                        str(tmp_path / "takes" / "ground2_subject2.bvh")], progress=quiet)
+    assert "loco" in db.tags[0] and "loco" not in db.tags[1]
+    with pytest.raises(SupertrackError, match="leaves no clip"):
+        load_database(f"{tmp_path / 'takes'}#tag=mine#exclude=mine", progress=quiet)
 
 
 def test_seconds_keep_a_span_of_each_clip(tmp_path: Path):

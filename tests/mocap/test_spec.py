@@ -20,6 +20,8 @@ def test_exclude_and_seconds_in_either_order():
     assert split_spec("a.bvh#exclude=X#seconds=-12.5")[1] == SpecOptions(frozenset({"x"}), 0.0, 12.5)
     assert split_spec("a.bvh#seconds=1.5-3")[1] == SpecOptions(frozenset(), 1.5, 3.0)
     assert split_spec("lafan1#weight=2.5#exclude=ground")[1] == SpecOptions(frozenset({"ground"}), weight=2.5)
+    assert split_spec("lafan1#tag=Loco, dance#exclude=x")[1] == SpecOptions(frozenset({"x"}),
+                                                                           tags=frozenset({"loco", "dance"}))
 
 
 def test_weighted_deepmimic_names_become_one_spec_each():
@@ -47,7 +49,8 @@ def test_bad_weights_name_what_is_wrong(spec: str, message: str):
 
 
 @pytest.mark.parametrize(("spec", "message"), [
-    ("a.bvh#frames=1-2", "not an option; known: #exclude=..., #seconds=..., #weight=..."),
+    ("a.bvh#frames=1-2", "not an option; known: #exclude=..., #seconds=..., #weight=..., #tag=..."),
+    ("a.bvh#tag=,", "#tag= names no tag"),
     ("a.bvh#exclude", "not an option"),
     ("a.bvh#exclude=", "names no tag"),
     ("a.bvh#seconds=3", "START-END in seconds"),
