@@ -322,9 +322,9 @@ demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
 What the figures mean: normalised episode length is how much of a 512-frame (8.5 s) episode the
 character lasts before its head is 25 cm off the mocap's; survival S(t) is the fraction of
 characters still up after t seconds; position error is the mean distance between simulated and
-mocap bodies. On a 2-core CPU the walk's evaluation stays near plain PD's for the first 5
-minutes and climbs between 5 and 7.5 (training.png shows the gym's noisy curve, which reads
-lower); after 7.5 minutes three seeds reached 0.96-1.00 (docs/results.md, "Learning speed").
+mocap bodies. On a 2-core CPU the walk's evaluation leaves plain PD's level between 2.5 and 5
+minutes of training, and three seeds were at 1.00 from 5 minutes on (docs/results.md, "Learning
+speed"; training.png shows the gym's curve, with exploration noise, which reads lower).
 Train on from here with: supertrack train --out {out} --resume --minutes 15""")
 
 
@@ -727,7 +727,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job on the default dataset: train briefly, then evaluate")
     demo.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
-    demo.add_argument("--minutes", type=float, default=10.0, help="training time (default 10)")
+    demo.add_argument("--minutes", type=float, default=9.0, help="training time (default 9)")
     demo.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     demo.set_defaults(fn=cmd_demo)
 
