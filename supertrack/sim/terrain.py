@@ -1,0 +1,125 @@
+"""Rough ground for the paper's §4.2: a seeded heightfield made with numpy, its MuJoCo ``hfield``,
+and the exact ground height under any point.
+
+The heights are white noise smoothed to a chosen ``wavelength`` (a Gaussian filter in the
+frequency domain, so the bumps are about that wide), shifted to mean zero and scaled so that the
+highest bump or deepest dip is ``amplitude``. They sample a square of side ``size`` centred on the
+origin every ``cell`` metres; ``heights[r, c]`` lies at ``x = -size/2 + c * cell``,
+``y = -size/2 + r * cell``.
+
+MuJoCo draws and collides a heightfield as two triangles a cell, split along the diagonal from
+sample ``(r, c)`` to ``(r + 1, c + 1)``; :func:`height_at` interpolates on those same triangles,
+so it is the height that contacts and ``mj_ray`` see, not a bilinear approximation of it.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+KINDS = ("flat", "rough")
+
+
+@dataclass
+class TerrainConfig:
+    """The ground: ``flat`` (MuJoCo's infinite plane, the default) or ``rough`` (a heightfield)."""
+
+    kind: str = "flat"
+    amplitude: float = 0.05  # m: the largest height above or below 0
+    wavelength: float = 1.0  # m: about how wide a bump is
+    size: float = 40.0  # m: side of the square patch, centred on the origin
+    cell: float = 0.1  # m between height samples
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"terrain.kind {self.kind!r} is not one of {list(KINDS)}")
+        if self.kind == "flat":
+            return
+        if not (self.amplitude > 0 and self.wavelength > 0 and self.cell > 0 and self.size >= 4 * self.cell):
+            raise ValueError("terrain: amplitude, wavelength and cell must be above 0, and size at least 4 cells "
+                             f"(got amplitude {self.amplitude}, wavelength {self.wavelength}, size {self.size}, "
+                             f"cell {self.cell})")
+        if self.wavelength < 2 * self.cell:
+            raise ValueError(f"terrain.wavelength ({self.wavelength} m) must be at least 2 cells "
+                             f"({2 * self.cell} m): shorter bumps fall between the samples")
+
+    @property
+    def samples(self) -> int:
+        """Samples along each side."""
+        return int(round(self.size / self.cell)) + 1
+
+
+def make_heights(cfg: TerrainConfig) -> np.ndarray:
+    """``[S, S]`` heights in metres (``S = cfg.samples``), seeded; zeros for flat ground."""
+    cfg.validate()
+    n = cfg.samples
+    if cfg.kind == "flat":
+        return np.zeros((n, n))
+    noise = np.random.default_rng(cfg.seed).standard_normal((n, n))
+    k = 2 * np.pi * np.fft.fftfreq(n, d=cfg.cell)  # rad / m along each axis
+    k2 = k[:, None] ** 2 + k[None, :] ** 2
+    sigma = cfg.wavelength / (2 * np.pi)  # a Gaussian bump of this standard deviation is ~wavelength wide
+    smooth = np.fft.ifft2(np.fft.fft2(noise) * np.exp(-0.5 * k2 * sigma**2)).real
+    smooth -= smooth.mean()
+    return smooth * (cfg.amplitude / np.abs(smooth).max())
+
+
+def hfield_xml(heights: np.ndarray, cfg: TerrainConfig, name: str = "terrain") -> tuple[str, str]:
+    """``(asset, geom)``: the MJCF ``<hfield>`` holding ``heights`` and the ``<geom>`` that places it,
+    so that the ground at sample ``(r, c)`` is exactly ``heights[r, c]`` (MuJoCo rescales the
+    elevation to [0, 1]; the geom's height and the field's vertical size undo that)."""
+    lo, hi = float(heights.min()), float(heights.max())
+    span = max(hi - lo, 1e-6)
+    half = (heights.shape[1] - 1) * cfg.cell / 2, (heights.shape[0] - 1) * cfg.cell / 2
+    # The elevation attribute lists its rows from +y to -y (an image's order), hence the flip.
+    elevation = " ".join(f"{v:.7g}" for v in heights[::-1].ravel())
+    asset = (f'<hfield name="{name}" nrow="{heights.shape[0]}" ncol="{heights.shape[1]}" '
+             f'size="{half[0]:.9g} {half[1]:.9g} {span:.9g} 0.1" elevation="{elevation}"/>')
+    geom = (f'<geom name="{name}" type="hfield" hfield="{name}" pos="0 0 {lo:.9g}" contype="1" conaffinity="2" '
+            f'rgba="0.8 0.8 0.8 1"/>')
+    return asset, geom
+
+
+def with_terrain(mjcf: str, cfg: TerrainConfig) -> str:
+    """A character's MJCF (see :func:`supertrack.character.mjcf.write_mjcf`) with its ground plane
+    replaced by the heightfield of ``cfg`` (kept as it is for flat ground). The field's geom keeps the
+    name ``floor``, and the plane's collision classes, so the rest of the code finds the ground as before."""
+    if cfg.kind == "flat":
+        return mjcf
+    root = ET.fromstring(mjcf)
+    world = root.find("worldbody")
+    floor = world.find("geom[@name='floor']") if world is not None else None
+    if floor is None:
+        raise ValueError("the MJCF has no geom named 'floor' to replace with the terrain")
+    asset_xml, geom_xml = hfield_xml(make_heights(cfg), cfg, name="floor")
+    asset = root.find("asset")
+    if asset is None:
+        asset = ET.Element("asset")
+        root.insert(list(root).index(world), asset)
+    asset.append(ET.fromstring(asset_xml))
+    index = list(world).index(floor)
+    world.remove(floor)
+    world.insert(index, ET.fromstring(geom_xml))
+    return ET.tostring(root, encoding="unicode")
+
+
+def height_at(heights: Tensor, cell: float, xy: Tensor) -> Tensor:
+    """The ground's height ``[...]`` under the points ``xy`` ``[..., 2]`` (world metres) on the
+    heightfield ``heights`` ``[S, S]`` centred on the origin: MuJoCo's triangles (see the module
+    docstring). Points past the edge take the height of the edge's nearest point."""
+    rows, cols = heights.shape
+    g = (xy + torch.tensor([(cols - 1) * cell / 2, (rows - 1) * cell / 2], dtype=xy.dtype)) / cell
+    gx, gy = g[..., 0].clamp(0, cols - 1), g[..., 1].clamp(0, rows - 1)
+    c0 = gx.floor().clamp(max=cols - 2).long()
+    r0 = gy.floor().clamp(max=rows - 2).long()
+    u, v = gx - c0, gy - r0  # [0, 1] within the cell, along x and y
+    h = heights.to(xy.dtype)
+    h00, h10, h01, h11 = h[r0, c0], h[r0, c0 + 1], h[r0 + 1, c0], h[r0 + 1, c0 + 1]
+    below = h00 + u * (h10 - h00) + v * (h11 - h10)  # u >= v: the triangle (0,0) (1,0) (1,1)
+    above = h00 + v * (h01 - h00) + u * (h11 - h01)  # u < v: the triangle (0,0) (0,1) (1,1)
+    return torch.where(u >= v, below, above)
