@@ -261,6 +261,34 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"wrote {path}")
 
 
+def cmd_view(args: argparse.Namespace) -> None:
+    import time
+
+    from supertrack.eval.run import open_run
+    from supertrack.viz.live import LiveCharacter
+    from supertrack.viz.view import Viewer
+
+    _setup_threads(1)
+    run = open_run(args.run, args.data, getattr(args, "checkpoint", None))
+    if run.data_note:
+        print(f"note: {run.data_note}", flush=True)
+    live = LiveCharacter(run, args.clip)
+    viewer = Viewer(live, host=args.host, port=args.port)
+    print(f"view: {args.run} ({run.algorithm}, iteration {run.iteration}) on {len(live.clips)} clip(s), live at "
+          f"http://localhost:{viewer.port} (from another machine: ssh -L {viewer.port}:localhost:{viewer.port} "
+          "THIS_HOST, then open that address); Ctrl-C stops", flush=True)
+    t0 = time.monotonic()
+    try:
+        viewer.run(args.seconds)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    seconds = max(time.monotonic() - t0, 1e-9)
+    print(f"view: stopped after {viewer.steps} control steps in {seconds:.1f} s ({viewer.steps / seconds:.1f} a "
+          f"second; real time is {live.fps:g}), {live.falls} falls")
+
+
 def cmd_render_world_model(args: argparse.Namespace) -> None:
     from supertrack.eval.run import open_run
     from supertrack.viz.video import render_world_model
@@ -692,6 +720,16 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--seconds", type=float, default=10.0, help="length (default 10)")
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
     rd.set_defaults(fn=cmd_render)
+
+    vw = sub.add_parser("view", help="a web page with the policy tracking a clip live, the mocap as a ghost")
+    vw.add_argument("run", help="run folder")
+    vw.add_argument("--data", default=None, help="data spec to track (default: the run's own)")
+    vw.add_argument("--clip", default=None, help="clip to start on (default: the first; the page picks others)")
+    vw.add_argument("--checkpoint", default=None, help="best, or a snapshot of the run (default: the last)")
+    vw.add_argument("--port", type=int, default=8080, help="port of the page (default 8080)")
+    vw.add_argument("--host", default="0.0.0.0", help="address to serve on (default 0.0.0.0: every interface)")
+    vw.add_argument("--seconds", type=float, default=None, help="stop after this long (default: at Ctrl-C)")
+    vw.set_defaults(fn=cmd_view)
 
     rw = sub.add_parser("render-world-model", help="the world model's open-loop prediction beside the simulation")
     rw.add_argument("run", help="run folder")

@@ -4,6 +4,7 @@ export take; the world-model commands refuse it with one clear line; bad setting
 from __future__ import annotations
 
 import json
+import socket
 from pathlib import Path
 
 import pytest
@@ -40,6 +41,13 @@ def test_a_ppo_run_is_a_run_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     assert main(["eval", str(run), "--episodes", "2", "--max-seconds", "1", "--json"]) == 0
     assert last_json(capsys)["episodes"] == 2 and (run / "training.png").exists()
     assert main(["render", str(run), "--out", str(tmp_path / "ppo.gif"), "--seconds", "0.1"]) == 0
+    capsys.readouterr()
+    with socket.socket() as sock:  # a free port for the viewer's page
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    assert main(["view", str(run), "--seconds", "1", "--host", "127.0.0.1", "--port", str(port)]) == 0
+    out = capsys.readouterr().out
+    assert f"http://localhost:{port}" in out and "view: stopped after" in out
     assert main(["export", str(run), "--out", str(tmp_path / "exp" / "policy.onnx"), "--json"]) == 0
     assert last_json(capsys)["bodies"] == opened.character.body_names
     assert "no world model" in error_line(capsys, ["render-world-model", str(run), "--out", str(tmp_path / "w.png")])

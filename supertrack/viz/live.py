@@ -1,0 +1,110 @@
+"""One character of a run driven live by its policy, a control step at a time: the model behind
+``supertrack view`` (and anything else that wants a character to watch), with no drawing in it.
+
+The character tracks one clip from its first frame, deterministically. When it falls it counts the
+fall and starts the clip again; a clip that is not cyclic starts again at its end. ``alive_s`` is
+the survival clock: the seconds since the last start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import mujoco
+import numpy as np
+import torch
+
+from supertrack.errors import SupertrackError
+from supertrack.eval.run import Run
+from supertrack.sim.shard import GymShard
+from supertrack.sim.step import has_diverged, has_fallen
+
+
+@dataclass(frozen=True)
+class GeomShape:
+    """A geom of the character as drawn: its body (index into the state's bodies), MuJoCo type
+    name, size (MuJoCo's), position and rotation (w-x-y-z) in its body's frame, colour."""
+
+    body: int
+    kind: str
+    size: tuple[float, ...]
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float]
+    rgba: tuple[float, float, float, float]
+
+
+def character_shapes(mjcf: str) -> list[GeomShape]:
+    """Every geom of the character's bodies (the ground left out), as its MJCF compiles."""
+    model = mujoco.MjModel.from_xml_string(mjcf)
+    shapes = []
+    for g in range(model.ngeom):
+        body = int(model.geom_bodyid[g])
+        if body == 0:
+            continue
+        kind = mujoco.mjtGeom(int(model.geom_type[g])).name.removeprefix("mjGEOM_").lower()
+        shapes.append(GeomShape(body - 1, kind, tuple(float(v) for v in model.geom_size[g]),
+                                tuple(float(v) for v in model.geom_pos[g]), tuple(float(v) for v in model.geom_quat[g]),
+                                tuple(float(v) for v in model.geom_rgba[g])))
+    return shapes
+
+
+class LiveCharacter:
+    """See the module docstring. ``step()`` advances one control step (1/60 s of simulated time)."""
+
+    def __init__(self, run: Run, clip: str | None = None, seed: int = 0):
+        self.run = run
+        self.fps = float(run.reference.fps)
+        self.shard = GymShard(run.character, run.reference, replace(run.config.gym, max_frames=0, compile=False), 1,
+                              seed=seed)
+        self.clip = 0
+        self.falls = 0
+        self.frames_alive = 0
+        self.restart(clip)
+
+    @property
+    def clips(self) -> list[str]:
+        return list(self.run.reference.names)
+
+    @property
+    def alive_s(self) -> float:
+        return self.frames_alive / self.fps
+
+    def restart(self, clip: str | None = None) -> None:
+        """Start ``clip`` (by name; None: the current one) again from its first frame."""
+        if clip is not None:
+            if clip not in self.clips:
+                raise SupertrackError(f"unknown clip {clip!r}; known: {self.clips}")
+            self.clip = self.clips.index(clip)
+        self.shard.place(torch.tensor([0]), torch.tensor([self.clip]), torch.tensor([0]))
+        self.frames_alive = 0
+
+    @torch.no_grad()
+    def step(self) -> bool:
+        """One control step of the policy; False when the character fell by the evaluation's rule
+        (it has started again)."""
+        shard = self.shard
+        kin_next = shard.kin_next
+        shard.control(self.run.models.policy)
+        sim = shard.advance()
+        self.frames_alive += 1
+        age = torch.tensor([self.frames_alive])
+        head = self.run.character.head
+        if bool((has_fallen(sim.pos, kin_next.pos[:, head, 2], head, age, self.run.config.gym)
+                 | has_diverged(sim.pos))[0]):
+            self.falls += 1
+            self.restart()
+            return False
+        ref = self.run.reference
+        if not bool(ref.cyclic[self.clip]) and int(self.shard.t[0]) >= int(ref.clip_len[self.clip]) - 1:
+            self.shard.place(torch.tensor([0]), torch.tensor([self.clip]), torch.tensor([0]))  # the clock runs on
+        return True
+
+    def bodies(self) -> tuple[np.ndarray, np.ndarray]:
+        """The simulated character's bodies: positions ``[B, 3]`` and rotations ``[B, 4]`` (w-x-y-z), world."""
+        s = self.shard.sim
+        return s.pos[0].double().numpy(), s.rot[0].double().numpy()
+
+    def ghost(self) -> tuple[np.ndarray, np.ndarray]:
+        """The reference's bodies at the character's frame, as :meth:`bodies`."""
+        k = self.shard.kinematic(0).kin
+        return k.pos[0].double().numpy(), k.rot[0].double().numpy()

@@ -1,0 +1,189 @@
+"""``supertrack view RUN``: a web page that shows the run's character tracking a clip live, with the
+mocap as a translucent ghost, served from Python by viser (its wheel ships the page; no build).
+
+The page is a three.js scene: each geom of the character is a mesh under its body's frame, the
+simulated character solid and the reference ghost blue; a panel picks the clip, restarts, pauses,
+steps one frame, slows time down, makes the camera follow, and shows the survival clock and the
+falls. The character (:class:`~supertrack.viz.live.LiveCharacter`) is stepped by one thread at
+60 control steps a second of wall-clock (times the speed); each step's body poses go to every
+open page at once. It needs no display: over SSH, forward the port
+(``ssh -L 8080:localhost:8080 HOST``) and open ``http://localhost:8080``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from supertrack.viz.live import GeomShape, LiveCharacter, character_shapes
+
+GHOST_RGB = (77, 128, 255)
+GHOST_OPACITY = 0.35
+
+
+def shape_mesh(shape: GeomShape) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices [V, 3], faces [F, 3])`` of a geom in its own frame (MuJoCo's sizes: radius and
+    half-length for capsules and cylinders, half-sizes for boxes, radius for spheres)."""
+    import trimesh  # viser's dependency
+
+    size = shape.size
+    if shape.kind == "capsule":
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[12, 12])
+    elif shape.kind == "sphere":
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    elif shape.kind == "box":
+        mesh = trimesh.creation.box(extents=[2 * s for s in size[:3]])
+    elif shape.kind == "cylinder":
+        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=16)
+    elif shape.kind == "ellipsoid":
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        mesh.apply_scale(size[:3])
+    else:
+        raise ValueError(f"the viewer cannot draw a {shape.kind} geom")
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32)
+
+
+class Viewer:
+    """The server, the scene and the stepping thread; see the module docstring."""
+
+    def __init__(self, live: LiveCharacter, host: str = "0.0.0.0", port: int = 8080, speed: float = 1.0):
+        import viser
+
+        self.live = live
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.port = self.server.get_port()
+        self.paused = False
+        self.speed = speed
+        self.follow = True
+        self._step_once = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.steps = 0
+        self._rate = (time.monotonic(), 0)  # (when, steps) at the last rate reading
+        self.steps_per_s = 0.0  # control steps a second of wall-clock over the last second or so (real time: 60)
+        self._lock = threading.Lock()  # the character is stepped and restarted under it
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        scene.add_grid("/floor", width=40.0, height=40.0, plane="xy", cell_size=0.5, section_size=2.0)
+        shapes = character_shapes(live.run.character.mjcf)
+        nbodies = live.run.character.num_bodies
+        self.frames = {who: [scene.add_frame(f"/{who}/b{b}", show_axes=False) for b in range(nbodies)]
+                       for who in ("sim", "ghost")}
+        for k, shape in enumerate(shapes):
+            vertices, faces = shape_mesh(shape)
+            solid = tuple(int(255 * c) for c in shape.rgba[:3])
+            scene.add_mesh_simple(f"/sim/b{shape.body}/g{k}", vertices, faces, color=solid, position=shape.pos,
+                                  wxyz=shape.quat)
+            scene.add_mesh_simple(f"/ghost/b{shape.body}/g{k}", vertices, faces, color=GHOST_RGB,
+                                  opacity=GHOST_OPACITY, position=shape.pos, wxyz=shape.quat, cast_shadow=False)
+        self._gui()
+        self._show()
+
+    # -- the panel ---------------------------------------------------------------------------
+    def _gui(self) -> None:
+        gui = self.server.gui
+        live = self.live
+        clip = gui.add_dropdown("clip", tuple(live.clips), initial_value=live.clips[live.clip])
+        restart = gui.add_button("restart")
+        pause = gui.add_checkbox("paused", initial_value=False)
+        step = gui.add_button("step one frame")
+        speed = gui.add_slider("speed", min=0.05, max=1.0, step=0.05, initial_value=self.speed)
+        follow = gui.add_checkbox("follow camera", initial_value=True)
+        ghost = gui.add_checkbox("show the mocap ghost", initial_value=True)
+        self.clock = gui.add_markdown("")
+
+        @clip.on_update
+        def _(_event) -> None:
+            with self._lock:
+                live.restart(clip.value)
+
+        @restart.on_click
+        def _(_event) -> None:
+            with self._lock:
+                live.restart()
+
+        @pause.on_update
+        def _(_event) -> None:
+            self.paused = pause.value
+
+        @step.on_click
+        def _(_event) -> None:
+            self._step_once = True
+
+        @speed.on_update
+        def _(_event) -> None:
+            self.speed = float(speed.value)
+
+        @follow.on_update
+        def _(_event) -> None:
+            self.follow = follow.value
+
+        @ghost.on_update
+        def _(_event) -> None:
+            for f in self.frames["ghost"]:
+                f.visible = ghost.value
+
+    # -- stepping ----------------------------------------------------------------------------
+    def _show(self) -> None:
+        """Send the current poses, the clock and (when following) the camera to every page."""
+        live = self.live
+        with self._lock:
+            poses = {"sim": live.bodies(), "ghost": live.ghost()}
+            text = (f"**{live.clips[live.clip]}**: up for {live.alive_s:5.1f} s, {live.falls} "
+                    f"fall{'s' if live.falls != 1 else ''}; step {self.steps}, {self.steps_per_s:.0f} a second")
+        with self.server.atomic():
+            for who, (pos, rot) in poses.items():
+                for f, p, q in zip(self.frames[who], pos, rot, strict=True):
+                    f.position, f.wxyz = p, q
+            self.clock.content = text
+        if self.follow:
+            root = poses["sim"][0][0]
+            for client in self.server.get_clients().values():
+                cam = client.camera
+                cam.look_at = (root[0], root[1], 0.9)
+                cam.position = (root[0] + 2.5, root[1] - 2.5, 1.6)
+
+    def step(self) -> None:
+        """One control step of the character, then its poses on the pages."""
+        with self._lock:
+            self.live.step()
+        self.steps += 1
+        when, steps = self._rate
+        now = time.monotonic()
+        if now - when >= 1.0:
+            self.steps_per_s = (self.steps - steps) / (now - when)
+            self._rate = (now, self.steps)
+        self._show()
+
+    def run(self, seconds: float | None = None) -> None:
+        """Step in real time (times the speed) until :meth:`stop`, Ctrl-C or ``seconds`` of wall-clock."""
+        t_end = None if seconds is None else time.monotonic() + seconds
+        next_t = time.monotonic()
+        while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            if self.paused and not self._step_once:
+                time.sleep(0.02)
+                next_t = time.monotonic()
+                continue
+            self._step_once = False
+            self.step()
+            next_t += 1.0 / (self.live.fps * max(self.speed, 1e-3))
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_t = time.monotonic()  # behind: do not try to catch up
+
+    def start(self) -> threading.Thread:
+        """:meth:`run` on a daemon thread."""
+        self._thread = threading.Thread(target=self.run, name="supertrack-view", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def stop(self) -> None:
+        """End the stepping (waiting for its thread, if :meth:`start` made one), then the server."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.server.stop()

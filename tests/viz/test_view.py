@@ -1,0 +1,132 @@
+"""The live viewer: the character's shapes as drawn, the live character's clock and falls, and the page itself
+in headless Chromium (Debian's package, which .ci/run installs): the character is drawn, and it moves."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from supertrack.character.from_skeleton import build_from_skeleton
+from supertrack.character.reference import build_reference
+from supertrack.errors import SupertrackError
+from supertrack.eval.run import Run
+from supertrack.learn.config import preset
+from supertrack.learn.features import fit_stats
+from supertrack.learn.networks import NetConfig
+from supertrack.learn.trainer import build_models
+from supertrack.viz.live import LiveCharacter, character_shapes
+from supertrack.viz.view import shape_mesh
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture
+def run(clip, tmp_path: Path) -> Run:
+    """An untrained run of the synthetic character (its policy starts near plain PD) on two copies of the clip."""
+    character = build_from_skeleton(clip.skeleton, "synthetic", [clip])
+    ref = build_reference([clip, dataclasses.replace(clip, name="second")], character)
+    cfg = preset("cpu")
+    cfg.policy.net = cfg.world_model.net = NetConfig(2, 32)
+    cfg.gym.compile = False
+    torch.manual_seed(0)
+    return Run(tmp_path, cfg, character, ref, build_models(cfg, character, fit_stats(ref, character)), 0, 0)
+
+
+def test_shapes_are_the_models_geoms_on_their_bodies(run: Run):
+    """One shape per geom of the character (not the floor), each on a body of the state, and meshes of a
+    capsule's MuJoCo size: 2 x (half-length + radius) long along z, 2 x radius wide."""
+    import mujoco
+
+    shapes = character_shapes(run.character.mjcf)
+    model = mujoco.MjModel.from_xml_string(run.character.mjcf)
+    assert len(shapes) == int((model.geom_bodyid > 0).sum())
+    assert {s.body for s in shapes} <= set(range(run.character.num_bodies))
+    capsule = next(s for s in shapes if s.kind == "capsule")
+    v, f = shape_mesh(capsule)
+    r, half = capsule.size[0], capsule.size[1]
+    extent = v.max(0) - v.min(0)
+    assert extent[2] == pytest.approx(2 * (half + r), rel=1e-3) and extent[0] == pytest.approx(2 * r, rel=0.05)
+    assert f.shape[1] == 3 and f.max() < len(v)
+
+
+def test_the_live_character_counts_falls_and_restarts(run: Run):
+    """Stepping advances the survival clock by 1/60 s a step; a policy that throws the joints about makes it fall
+    (the evaluation's rule), which is counted and restarts the clock; restart() and a new clip start from the
+    clip's first frame."""
+    live = LiveCharacter(run)
+    assert live.clips == run.reference.names and live.clips[1] == "second"
+    for _ in range(6):
+        assert live.step()
+    assert live.alive_s == pytest.approx(6 / 60) and int(live.shard.t[0]) == 6
+    pos, rot = live.bodies()
+    assert pos.shape == (run.character.num_bodies, 3) and rot.shape == (run.character.num_bodies, 4)
+    assert np.allclose(np.linalg.norm(rot, axis=1), 1.0, atol=1e-5)
+    assert live.ghost()[0].shape == pos.shape
+    live.restart(live.clips[1])
+    assert live.clip == 1 and live.alive_s == 0.0 and int(live.shard.t[0]) == 0
+    with pytest.raises(SupertrackError, match="unknown clip 'nope'"):
+        live.restart("nope")
+
+    class Flail(torch.nn.Module):
+        def forward(self, sim, kin_next):
+            return torch.full((sim.pos.shape[0], run.character.num_joints, 3), 3.0)
+
+    run.models.policy = Flail()
+    fell = [not live.step() for _ in range(600)]
+    assert any(fell) and live.falls == sum(fell) and live.alive_s < 10.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _character_pixels(png: bytes) -> np.ndarray:
+    """``[H, W]`` bool: the character's warm colour (its geoms' tan), not the white page, grey grid or blue ghost."""
+    import io
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    r, b = img[..., 0], img[..., 2]
+    return (r - b > 40) & (r > 80)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install chromium)")
+def test_the_page_draws_the_character_and_it_moves(run: Run):
+    """`view`'s page in headless Chromium: two screenshots a second apart both show the character (pixels of its
+    colour), and they differ where it is (it moves: the policy is stepped live)."""
+    from playwright.sync_api import sync_playwright
+
+    from supertrack.viz.view import Viewer
+
+    viewer = Viewer(LiveCharacter(run), host="127.0.0.1", port=_free_port())
+    viewer.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                        args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            page = browser.new_page(viewport={"width": 640, "height": 480})
+            page.goto(f"http://127.0.0.1:{viewer.port}")
+            page.wait_for_selector("canvas", timeout=60_000)
+            deadline = time.monotonic() + 60
+            first = _character_pixels(page.screenshot())
+            while first.sum() < 200 and time.monotonic() < deadline:  # the scene arrives over the websocket
+                time.sleep(0.5)
+                first = _character_pixels(page.screenshot())
+            time.sleep(1.0)
+            second = _character_pixels(page.screenshot())
+            browser.close()
+    finally:
+        viewer.stop()
+    assert first.sum() >= 200 and second.sum() >= 200, "the character is not drawn"
+    assert (first ^ second).sum() >= 50, "the character did not move between the screenshots"
+    assert viewer.steps > 30
