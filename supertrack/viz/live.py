@@ -4,6 +4,11 @@
 The character tracks one clip from its first frame, deterministically. When it falls it counts the
 fall and starts the clip again; a clip that is not cyclic starts again at its end. ``alive_s`` is
 the survival clock: the seconds since the last start.
+
+With ``predict = W`` frames (a SuperTrack run), the world model also runs open loop beside the
+simulation, as in the paper's Fig. 1: from the simulated state it takes the same PD targets the
+simulation gets, frame after frame, and starts again from the simulated state every ``W`` frames;
+``predicted()`` is its state now.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
 from supertrack.sim.step import has_diverged, has_fallen
+from supertrack.state import BodyState
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,15 @@ class LiveCharacter:
         self.clip = 0
         self.falls = 0
         self.frames_alive = 0
+        self.predict = 0  # frames of each open-loop prediction (0: none)
+        self._predicted: BodyState | None = None
+        self._predicted_frames = 0
         self.restart(clip)
+
+    @property
+    def can_predict(self) -> bool:
+        """Whether the run has a world model (a PPO run has none)."""
+        return self.run.models.world_model is not None
 
     @property
     def clips(self) -> list[str]:
@@ -77,6 +91,7 @@ class LiveCharacter:
             self.clip = self.clips.index(clip)
         self.shard.place(torch.tensor([0]), torch.tensor([self.clip]), torch.tensor([0]))
         self.frames_alive = 0
+        self._predicted = None
 
     @torch.no_grad()
     def step(self) -> bool:
@@ -84,8 +99,10 @@ class LiveCharacter:
         (it has started again)."""
         shard = self.shard
         kin_next = shard.kin_next
-        shard.control(self.run.models.policy)
+        start = shard.sim
+        targets = shard.control(self.run.models.policy)
         sim = shard.advance()
+        self._predict(start, targets.rot, targets.vel)
         self.frames_alive += 1
         age = torch.tensor([self.frames_alive])
         head = self.run.character.head
@@ -98,6 +115,23 @@ class LiveCharacter:
         if not bool(ref.cyclic[self.clip]) and int(self.shard.t[0]) >= int(ref.clip_len[self.clip]) - 1:
             self.shard.place(torch.tensor([0]), torch.tensor([self.clip]), torch.tensor([0]))  # the clock runs on
         return True
+
+    def _predict(self, start: BodyState, target_rot: torch.Tensor, target_vel: torch.Tensor) -> None:
+        """Advance the open-loop prediction one frame with the simulation's targets (from ``start``,
+        the simulated state, when a new window begins)."""
+        if self.predict <= 0 or not self.can_predict:
+            self._predicted = None
+            return
+        if self._predicted is None or self._predicted_frames >= self.predict:
+            self._predicted, self._predicted_frames = start, 0
+        self._predicted = self.run.models.world_model.step(self._predicted, target_rot, target_vel, 1.0 / self.fps)
+        self._predicted_frames += 1
+
+    def predicted(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The world model's open-loop state now, as :meth:`bodies`; None without a prediction."""
+        if self._predicted is None:
+            return None
+        return self._predicted.pos[0].double().numpy(), self._predicted.rot[0].double().numpy()
 
     def bodies(self) -> tuple[np.ndarray, np.ndarray]:
         """The simulated character's bodies: positions ``[B, 3]`` and rotations ``[B, 4]`` (w-x-y-z), world."""

@@ -21,6 +21,8 @@ from supertrack.viz.live import GeomShape, LiveCharacter, character_shapes
 
 GHOST_RGB = (77, 128, 255)
 GHOST_OPACITY = 0.35
+PREDICTION_RGB = (255, 140, 26)
+PREDICTION_FRAMES = 32  # each open-loop prediction of the world model, as Fig. 1 and the policy's window
 
 
 def shape_mesh(shape: GeomShape) -> tuple[np.ndarray, np.ndarray]:
@@ -69,15 +71,17 @@ class Viewer:
         scene.add_grid("/floor", width=40.0, height=40.0, plane="xy", cell_size=0.5, section_size=2.0)
         shapes = character_shapes(live.run.character.mjcf)
         nbodies = live.run.character.num_bodies
-        self.frames = {who: [scene.add_frame(f"/{who}/b{b}", show_axes=False) for b in range(nbodies)]
-                       for who in ("sim", "ghost")}
+        puppets = ("sim", "ghost", "prediction") if live.can_predict else ("sim", "ghost")
+        self.frames = {who: [scene.add_frame(f"/{who}/b{b}", show_axes=False, visible=who != "prediction")
+                             for b in range(nbodies)] for who in puppets}
         for k, shape in enumerate(shapes):
             vertices, faces = shape_mesh(shape)
             solid = tuple(int(255 * c) for c in shape.rgba[:3])
             scene.add_mesh_simple(f"/sim/b{shape.body}/g{k}", vertices, faces, color=solid, position=shape.pos,
                                   wxyz=shape.quat)
-            scene.add_mesh_simple(f"/ghost/b{shape.body}/g{k}", vertices, faces, color=GHOST_RGB,
-                                  opacity=GHOST_OPACITY, position=shape.pos, wxyz=shape.quat, cast_shadow=False)
+            for who, rgb in (("ghost", GHOST_RGB), ("prediction", PREDICTION_RGB))[: len(puppets) - 1]:
+                scene.add_mesh_simple(f"/{who}/b{shape.body}/g{k}", vertices, faces, color=rgb, opacity=GHOST_OPACITY,
+                                      position=shape.pos, wxyz=shape.quat, cast_shadow=False)
         self._gui()
         self._show()
 
@@ -92,6 +96,10 @@ class Viewer:
         speed = gui.add_slider("speed", min=0.05, max=1.0, step=0.05, initial_value=self.speed)
         follow = gui.add_checkbox("follow camera", initial_value=True)
         ghost = gui.add_checkbox("show the mocap ghost", initial_value=True)
+        predict = gui.add_checkbox(f"world model, {PREDICTION_FRAMES} frames open loop (orange)", initial_value=False,
+                                   visible=live.can_predict,
+                                   hint="the world model steps beside the simulation with the same PD targets, "
+                                        f"from the simulated state every {PREDICTION_FRAMES} frames (Fig. 1)")
         self.clock = gui.add_markdown("")
 
         @clip.on_update
@@ -125,12 +133,22 @@ class Viewer:
             for f in self.frames["ghost"]:
                 f.visible = ghost.value
 
+        @predict.on_update
+        def _(_event) -> None:
+            with self._lock:
+                live.predict = PREDICTION_FRAMES if predict.value else 0
+            for f in self.frames.get("prediction", []):
+                f.visible = predict.value
+
     # -- stepping ----------------------------------------------------------------------------
     def _show(self) -> None:
         """Send the current poses, the clock and (when following) the camera to every page."""
         live = self.live
         with self._lock:
             poses = {"sim": live.bodies(), "ghost": live.ghost()}
+            predicted = live.predicted()
+            if predicted is not None:
+                poses["prediction"] = predicted
             text = (f"**{live.clips[live.clip]}**: up for {live.alive_s:5.1f} s, {live.falls} "
                     f"fall{'s' if live.falls != 1 else ''}; step {self.steps}, {self.steps_per_s:.0f} a second")
         with self.server.atomic():

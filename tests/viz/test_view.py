@@ -130,3 +130,27 @@ def test_the_page_draws_the_character_and_it_moves(run: Run):
     assert first.sum() >= 200 and second.sum() >= 200, "the character is not drawn"
     assert (first ^ second).sum() >= 50, "the character did not move between the screenshots"
     assert viewer.steps > 30
+
+
+def test_the_world_model_predicts_open_loop_beside_the_simulation(run: Run):
+    """With predict = 4, the world model steps beside the simulation with its PD targets and starts again from the
+    simulated state every 4 frames: one frame after a new window begins it is one world-model step from the state
+    the simulation had; without predict (or after a restart) there is no prediction, and a run with no world model
+    cannot predict."""
+    live = LiveCharacter(run)
+    assert live.can_predict and live.predicted() is None
+    live.predict = 4
+    for _ in range(4):
+        live.step()
+    start = live.shard.sim
+    targets = live.shard.control(run.models.policy)  # what step() will send next (control is deterministic)
+    live.step()  # the fifth frame: a new window from `start`
+    with torch.no_grad():
+        expected = run.models.world_model.step(start, targets.rot, targets.vel, 1 / 60)
+    pos, _ = live.predicted()
+    assert np.allclose(pos, expected.pos[0].double().numpy(), atol=1e-5)
+    assert not np.allclose(pos, live.bodies()[0], atol=1e-4)  # an untrained world model is not the simulation
+    live.restart()
+    assert live.predicted() is None
+    run.models.world_model = None
+    assert not LiveCharacter(run).can_predict
