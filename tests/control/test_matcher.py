@@ -1,0 +1,52 @@
+"""The motion-matching controller on synthetic walks: it moves where the database's root motion takes it, its
+poses are whole rotations that change smoothly across its jumps, and the scripted player is seeded."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from conftest import synthetic_clip
+from test_features import SYNTHETIC
+
+from supertrack.control.matcher import MotionMatcher, RandomPlayer, record
+from supertrack.math.quat import quat_angle
+from supertrack.mocap.skeleton import forward_kinematics
+
+
+def clips():
+    """Two straight walks along -Y (the synthetic clip), one of them faster by a quarter."""
+    slow = synthetic_clip(240)
+    fast = dataclasses.replace(synthetic_clip(240), name="fast", root_pos=synthetic_clip(240).root_pos * torch.tensor(
+        [1.0, 1.25, 1.0], dtype=torch.float64))
+    return [slow, fast]
+
+
+def test_the_character_walks_on_with_smooth_poses_across_jumps():
+    """Asked to walk on along -Y at 1 m/s for 6 s: the character goes about 1 m a second along -Y, each root
+    rotation and joint rotation is a unit quaternion, and no joint turns more than 0.15 rad between two frames,
+    jumps included (inertialised); it searched every 10 frames and jumped at least once (the clips end)."""
+    m = MotionMatcher(clips(), SYNTHETIC, search_every=10)
+    start = m.origin.clone()
+    vel = torch.tensor([0.0, -1.0], dtype=torch.float64)
+    facing = torch.tensor(-torch.pi / 2, dtype=torch.float64)
+    poses = [m.step(vel, facing) for _ in range(360)]
+    root = torch.stack([p for p, _ in poses])
+    rot = torch.stack([q for _, q in poses])
+    assert torch.allclose(rot.norm(dim=-1), torch.ones(rot.shape[:2], dtype=torch.float64), atol=1e-6)
+    travelled = root[-1] - start
+    assert -7.0 < float(travelled[1]) < -5.0 and abs(float(travelled[0])) < 0.3
+    assert float(quat_angle(rot[1:], rot[:-1]).max()) < 0.15
+    assert m.jumps >= 1
+    pos_w, _ = forward_kinematics(m.skeleton, root, rot)
+    assert float(pos_w[:, :, 2].min()) > -0.1  # feet stay about the ground (the root height is the database's)
+
+
+def test_the_scripted_player_is_seeded_and_a_recording_is_a_clip():
+    a, b = RandomPlayer(seed=3), RandomPlayer(seed=3)
+    first = [a() for _ in range(600)]
+    assert all(torch.equal(x[0], y[0]) for x, y in zip(first, [b() for _ in range(600)], strict=True))
+    assert len({round(float(v.norm()), 3) for v, _ in first}) >= 2  # it changes speed within 10 s
+    clip = record(MotionMatcher(clips(), SYNTHETIC), 2.0, RandomPlayer(seed=1))
+    assert clip.num_frames == 120 and clip.fps == 60.0 and clip.skeleton.names == clips()[0].skeleton.names
+    assert clip.rot_l.shape == (120, clip.skeleton.num_joints, 4) and not clip.cyclic
