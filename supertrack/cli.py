@@ -520,6 +520,36 @@ def _add_learning_parser(bench) -> None:
     bl.set_defaults(fn=cmd_bench_learning)
 
 
+def cmd_control_record(args: argparse.Namespace) -> None:
+    import time
+
+    from supertrack.control.features import MatchConfig
+    from supertrack.control.matcher import MotionMatcher, RandomPlayer, record
+    from supertrack.mocap.bvh import write_bvh
+    from supertrack.mocap.database import load_database
+
+    cfg = MatchConfig()
+    if args.joints:
+        names = [n.strip() for n in args.joints.split(",")]
+        if len(names) != 5 or not all(names):
+            raise SupertrackError(f"--joints {args.joints!r}: give five names, HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,"
+                                  "RIGHT_FOOT")
+        cfg = MatchConfig(*names)
+    if args.minutes <= 0:
+        raise SupertrackError(f"--minutes {args.minutes:g}: more than 0")
+    db = load_database(args.data)
+    t0 = time.monotonic()
+    matcher = MotionMatcher(db.clips, cfg, search_every=args.search_every)
+    print(f"control record: a motion-matching controller on {_clip_names([c.name for c in db.clips])} "
+          f"({len(matcher.db.features):,} matchable frames), driven {args.minutes:g} min by a scripted player "
+          f"(seed {args.seed})", flush=True)
+    clip = record(matcher, 60.0 * args.minutes, RandomPlayer(args.seed, fps=matcher.fps), name=Path(args.out).stem,
+                  progress=lambda m: print(m, flush=True))
+    path = write_bvh(clip, args.out)
+    print(f"wrote {path}: {clip.num_frames:,} frames at {clip.fps:g} Hz, {matcher.jumps} jumps, in "
+          f"{time.monotonic() - t0:.1f} s; train on it with: supertrack train --data {path}")
+
+
 def _add_experiment_parser(sub) -> None:
     from supertrack.bench.experiment import EXPERIMENTS
 
@@ -773,6 +803,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_baseline_parsers(sub, bench)
     _add_learning_parser(bench)
     _add_experiment_parser(sub)
+    ctl = sub.add_parser("control", help="motion matching: a kinematic controller that a player steers").add_subparsers(
+        dest="what", required=True)
+    rec = ctl.add_parser("record", help="a scripted random player drives the controller; the motion as a BVH that "
+                                        "train takes")
+    rec.add_argument("--data", required=True, help="the locomotion database (a data spec of BVH takes)")
+    rec.add_argument("--minutes", type=float, default=15.0, help="length of the recording (default 15)")
+    rec.add_argument("--out", required=True, help="FILE.bvh")
+    rec.add_argument("--seed", type=int, default=0, help="the player's seed (default 0)")
+    rec.add_argument("--search-every", type=int, default=10, help="frames between searches (default 10)")
+    rec.add_argument("--joints", default=None, help="HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT of the skeleton "
+                                                     "(default LaFAN1's: Hips,LeftUpLeg,RightUpLeg,LeftFoot,RightFoot)")
+    rec.set_defaults(fn=cmd_control_record)
     return p
 
 

@@ -21,6 +21,7 @@ import os
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -554,3 +555,54 @@ def _build(
         scale=scale,
         up=up,
     )
+
+
+# ----------------------------------------------------------------------------- writing
+def write_bvh(clip, path: str | os.PathLike) -> Path:
+    """Write ``clip`` (a :class:`~supertrack.mocap.skeleton.Clip`: Z up, metres) as a BVH file in
+    centimetres with Z up, which :func:`read_bvh` (and ``load_bvh``) read back as the same motion:
+    the root with position and ``Zrotation Yrotation Xrotation`` channels, every other joint with
+    those three rotations (``R = Rz @ Ry @ Rx``), an End Site on every leaf (the skeleton's end site,
+    or a point at the joint). Joints are written depth first (so their order may differ from the
+    skeleton's)."""
+    skel = clip.skeleton
+    children: dict[int, list[int]] = {j: [] for j in range(skel.num_joints)}
+    for j, p in enumerate(skel.parents):
+        if p >= 0:
+            children[p].append(j)
+    offsets = skel.offsets.double().numpy() * 100.0
+    lines, order = ["HIERARCHY"], []
+
+    def fmt(v) -> str:
+        return " ".join(f"{float(x):.6f}" for x in v)
+
+    def write_joint(j: int, depth: int) -> None:
+        pad = "  " * depth
+        root = skel.parents[j] < 0
+        lines.extend([f"{pad}{'ROOT' if root else 'JOINT'} {skel.names[j]}", f"{pad}{{",
+                      f"{pad}  OFFSET {fmt(np.zeros(3) if root else offsets[j])}",
+                      f"{pad}  CHANNELS " + ("6 Xposition Yposition Zposition " if root else "3 ")
+                      + "Zrotation Yrotation Xrotation"])
+        order.append(j)
+        for c in children[j]:
+            write_joint(c, depth + 1)
+        if not children[j]:
+            end = skel.end_sites.get(j)
+            site = np.zeros(3) if end is None else end.double().numpy() * 100.0
+            lines.extend([f"{pad}  End Site", f"{pad}  {{", f"{pad}    OFFSET {fmt(site)}", f"{pad}  }}"])
+        lines.append(f"{pad}}}")
+
+    write_joint(skel.parents.index(-1), 0)
+    m = quat_to_matrix(clip.rot_l.double()[:, order]).numpy()  # [F, J, 3, 3]
+    # R = Rz(a) Ry(b) Rx(c): R[2, 0] = -sin b, R[1, 0] / R[0, 0] = tan a, R[2, 1] / R[2, 2] = tan c.
+    b = np.arcsin(np.clip(-m[..., 2, 0], -1.0, 1.0))
+    a = np.arctan2(m[..., 1, 0], m[..., 0, 0])
+    c = np.arctan2(m[..., 2, 1], m[..., 2, 2])
+    euler = np.degrees(np.stack((a, b, c), axis=-1)).reshape(len(m), -1)  # [F, 3J]
+    values = np.concatenate((clip.root_pos.double().numpy() * 100.0, euler), axis=1)
+    lines += ["MOTION", f"Frames: {len(values)}", f"Frame Time: {1.0 / clip.fps:.8f}"]
+    lines += [" ".join(f"{v:.5f}" for v in row) for row in values]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -50,3 +50,25 @@ def test_the_scripted_player_is_seeded_and_a_recording_is_a_clip():
     clip = record(MotionMatcher(clips(), SYNTHETIC), 2.0, RandomPlayer(seed=1))
     assert clip.num_frames == 120 and clip.fps == 60.0 and clip.skeleton.names == clips()[0].skeleton.names
     assert clip.rot_l.shape == (120, clip.skeleton.num_joints, 4) and not clip.cyclic
+
+
+def test_control_record_writes_a_bvh_that_train_takes(tmp_path, capsys):
+    """`control record` on a database of BVH takes writes the player's recording as a BVH that loads as a 60 Hz
+    clip of the same skeleton; --joints names the hips and feet of another skeleton, and a wrong count of names
+    is one error line."""
+    from supertrack.cli import main
+    from supertrack.mocap.bvh import write_bvh
+    from supertrack.mocap.database import load_database
+
+    takes = [write_bvh(c, tmp_path / f"{c.name}.bvh") for c in clips()]
+    out = tmp_path / "rec.bvh"
+    joints = "pelvis,l_hip,r_hip,l_ankle,r_ankle"
+    assert main(["control", "record", "--data", str(tmp_path / "*.bvh"), "--minutes", "0.05", "--joints", joints,
+                 "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    rec = load_database(str(out), progress=lambda m: None).clips[0]
+    assert rec.num_frames == 180 and rec.fps == 60.0
+    assert sorted(rec.skeleton.names) == sorted(load_database(str(takes[0]), progress=lambda m: None)
+                                                .clips[0].skeleton.names)
+    assert main(["control", "record", "--data", str(takes[0]), "--joints", "pelvis", "--out", str(out)]) == 2
+    assert "give five names" in capsys.readouterr().err
