@@ -104,14 +104,13 @@ def _character_pixels(png: bytes) -> np.ndarray:
 def test_the_page_draws_the_character_and_it_moves(run: Run):
     """`view`'s page in headless Chromium: two screenshots a second apart both show the character (pixels of its
     colour), and they differ where it is (it moves: the policy is stepped live)."""
-    from playwright.sync_api import sync_playwright
-
+    playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
     from supertrack.viz.view import Viewer
 
     viewer = Viewer(LiveCharacter(run), host="127.0.0.1", port=_free_port())
     viewer.start()
     try:
-        with sync_playwright() as p:
+        with playwright.sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
                                         args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
             page = browser.new_page(viewport={"width": 640, "height": 480})
