@@ -353,6 +353,7 @@ characters still up after t seconds; position error is the mean distance between
 mocap bodies. On a 2-core CPU the walk's evaluation leaves plain PD's level between 2.5 and 5
 minutes of training, and three seeds were at 1.00 from 5 minutes on (docs/results.md, "Learning
 speed"; training.png shows the gym's curve, with exploration noise, which reads lower).
+Watch it live in a browser: supertrack view {out}   (then open http://localhost:8080)
 Train on from here with: supertrack train --out {out} --resume --minutes 15""")
 
 
