@@ -7,7 +7,7 @@ import dataclasses
 
 import torch
 from conftest import synthetic_clip
-from test_features import SYNTHETIC
+from test_match_features import SYNTHETIC
 
 from supertrack.control.matcher import MotionMatcher, RandomPlayer, record
 from supertrack.math.quat import quat_angle
