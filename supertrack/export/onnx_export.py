@@ -104,7 +104,11 @@ def _gemm_to_matmul(model) -> list[str]:
 
 
 def quantize_int8(src: str | Path, dst: str | Path, bodies: int) -> None:
-    """``dst``: ``src`` with the MLP's matrix products in int8 (per-channel weights, dynamic activations)."""
+    """``dst``: ``src`` with the MLP's matrix products in int8 (per-channel weights, dynamic activations).
+
+    Weights use 7 of the 8 bits (``reduce_range``): on x86 CPUs without VNNI (AVX2 ones, the AMD EPYC
+    of this project's machines among them) ONNX Runtime's u8 x s8 products otherwise saturate, and
+    a test policy's PD targets were 0.27 off fp32's (largest quaternion component) against 0.016 with 7-bit weights."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
@@ -117,7 +121,7 @@ def quantize_int8(src: str | Path, dst: str | Path, bodies: int) -> None:
         onnx.save(model, str(mm))
         root.setLevel(logging.ERROR)  # the quantiser suggests pre-processing, meant for conv nets
         try:
-            quantize_dynamic(str(mm), str(dst), weight_type=QuantType.QInt8, per_channel=True,
+            quantize_dynamic(str(mm), str(dst), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
                              op_types_to_quantize=["MatMul"], nodes_to_quantize=layers)
         finally:
             root.setLevel(level)
