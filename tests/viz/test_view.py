@@ -102,8 +102,9 @@ def _character_pixels(png: bytes) -> np.ndarray:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install chromium)")
 def test_the_page_draws_the_character_and_it_moves(run: Run):
-    """`view`'s page in headless Chromium: two screenshots a second apart both show the character (pixels of its
-    colour), and they differ where it is (it moves: the policy is stepped live)."""
+    """`view`'s page in headless Chromium: screenshots a second apart show the character (pixels of its colour),
+    and they differ where it is (it moves: the policy is stepped live). The synthetic walk repeats every second,
+    so a third screenshot half a second later is compared with both: a pose a whole cycle on can look the same."""
     playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
     from supertrack.viz.view import Viewer
 
@@ -123,11 +124,14 @@ def test_the_page_draws_the_character_and_it_moves(run: Run):
                 first = _character_pixels(page.screenshot())
             time.sleep(1.0)
             second = _character_pixels(page.screenshot())
+            time.sleep(0.5)
+            third = _character_pixels(page.screenshot())
             browser.close()
     finally:
         viewer.stop()
     assert first.sum() >= 200 and second.sum() >= 200, "the character is not drawn"
-    assert (first ^ second).sum() >= 50, "the character did not move between the screenshots"
+    moved = max((first ^ second).sum(), (first ^ third).sum(), (second ^ third).sum())
+    assert moved >= 50, f"the character did not move: {moved} pixels changed"
     assert viewer.steps > 30
 
 
