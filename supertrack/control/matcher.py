@@ -133,10 +133,11 @@ class MotionMatcher:
         (m/s, world) and ``desired_facing`` (rad about +z) are what the player asks for now."""
         last = len(self.takes[self.clip].yaw) - 1
         self.since_search += 1
-        if self.since_search >= self.search_every or self.frame + 1 + max(FUTURE) > last:
+        at_end = self.frame + 1 + max(FUTURE) > last  # the clip's matchable frames are behind: must jump
+        if self.since_search >= self.search_every or at_end:
             self.since_search = 0
             clip, frame, _ = self.db.search(self._query(desired_vel, desired_facing))
-            if clip != self.clip or abs(frame - self.frame) > 2:
+            if at_end or clip != self.clip or abs(frame - self.frame) > 2:
                 self._jump(clip, frame)
         take = self.takes[self.clip]
         f = min(self.frame + 1, len(take.yaw) - 1)
