@@ -39,6 +39,11 @@ class GeomShape:
     rgba: tuple[float, float, float, float]
 
 
+def single_shard(run: Run, seed: int = 0) -> GymShard:
+    """One character in the run's gym, for watching it: episodes uncapped, the maths eager."""
+    return GymShard(run.character, run.reference, replace(run.config.gym, max_frames=0, compile=False), 1, seed=seed)
+
+
 def character_shapes(mjcf: str) -> list[GeomShape]:
     """Every geom of the character's bodies (the ground left out), as its MJCF compiles."""
     model = mujoco.MjModel.from_xml_string(mjcf)
@@ -60,8 +65,7 @@ class LiveCharacter:
     def __init__(self, run: Run, clip: str | None = None, seed: int = 0):
         self.run = run
         self.fps = float(run.reference.fps)
-        self.shard = GymShard(run.character, run.reference, replace(run.config.gym, max_frames=0, compile=False), 1,
-                              seed=seed)
+        self.shard = single_shard(run, seed)
         self.clip = 0
         self.falls = 0
         self.frames_alive = 0

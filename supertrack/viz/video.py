@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ import torch
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
+from supertrack.viz.live import single_shard
 from supertrack.viz.render import GHOST_RGBA, PREDICTION_RGBA, Scene, write_video
 
 VIDEO_FPS = 30.0
@@ -18,7 +18,7 @@ VIDEO_FPS = 30.0
 
 def _shard(run: Run, clip: str | None, seed: int = 0) -> tuple[GymShard, int]:
     ref = run.reference
-    shard = GymShard(run.character, ref, replace(run.config.gym, max_frames=0, compile=False), 1, seed=seed)
+    shard = single_shard(run, seed)
     if clip is None:
         c = 0
     elif clip in ref.names:
