@@ -64,6 +64,11 @@ def to_ground(v_w: Tensor, facing: Tensor) -> Tensor:
     return torch.stack(out + ([v_w[..., 2]] if v_w.shape[-1] == 3 else []), dim=-1)
 
 
+def from_ground(v: Tensor, facing: Tensor) -> Tensor:
+    """Ground-frame vectors ``[..., 3]`` (or ``[..., 2]``) in the world: the inverse of :func:`to_ground`."""
+    return to_ground(v, facing * torch.tensor([1.0, -1.0], dtype=facing.dtype))
+
+
 def clip_features(clip: Clip, cfg: MatchConfig) -> tuple[Tensor, Tensor]:
     """``(features [F, 27], matchable [F] bool)`` of every frame of ``clip``, unscaled."""
     skel = clip.skeleton

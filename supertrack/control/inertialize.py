@@ -11,13 +11,14 @@ import math
 
 from torch import Tensor
 
+from supertrack.control.trajectory import damping
 from supertrack.math.quat import quat_diff_rotvec, quat_mul, rotvec_to_quat
 
 
 def decay(offset: Tensor, velocity: Tensor, halflife: float, dt: float) -> tuple[Tensor, Tensor]:
     """``(offset, velocity)`` ``dt`` seconds on of a critically damped spring towards 0 whose offset
     halves about every ``halflife`` seconds from rest (exact for any ``dt``)."""
-    y = 2.0 * math.log(2.0) / max(halflife, 1e-5)
+    y = damping(halflife)
     j1 = velocity + offset * y
     e = math.exp(-y * dt)
     return e * (offset + j1 * dt), e * (velocity - j1 * y * dt)

@@ -24,6 +24,7 @@ from supertrack.control.features import (
     MatchConfig,
     MatchDatabase,
     clip_features,
+    from_ground,
     ground_frames,
     to_ground,
 )
@@ -101,11 +102,15 @@ class MotionMatcher:
         state = GroundState(self.origin[:2], self.vel, self.acc, self.yaw)
         pos, facing = desired_trajectory(state, desired_vel.double(), desired_facing.double(), self.fps,
                                          self.trajectory_halflife)
-        heading = torch.stack((self.yaw.cos(), self.yaw.sin()))
+        heading = self._heading()
         traj_pos = to_ground(pos - self.origin[:2], heading)
         traj_dir = to_ground(facing, heading)
         pose = self.takes[self.clip].features[self.frame, :POSE_FEATURES].double()
         return torch.cat([pose, traj_pos.flatten(), traj_dir.flatten()])
+
+    def _heading(self) -> Tensor:
+        """The character's facing now as a unit vector ``[2]``."""
+        return torch.stack((self.yaw.cos(), self.yaw.sin()))
 
     def _local_pose(self) -> tuple[Tensor, Tensor]:
         """``(root position in the ground frame [3], rotations [J, 4] with the root's relative)`` of the
@@ -144,8 +149,7 @@ class MotionMatcher:
         # The database's root motion from frame f - 1 to f, in the ground frame of f - 1, onto the character's.
         heading = torch.stack((take.yaw[f - 1].cos(), take.yaw[f - 1].sin()))
         step_local = to_ground((take.origin[f] - take.origin[f - 1])[:2], heading)
-        c, s = self.yaw.cos(), self.yaw.sin()
-        step_w = torch.stack((c * step_local[0] - s * step_local[1], s * step_local[0] + c * step_local[1]))
+        step_w = from_ground(step_local, self._heading())
         vel = step_w * self.fps
         self.acc = (vel - self.vel) * self.fps
         self.vel = vel
@@ -157,9 +161,7 @@ class MotionMatcher:
         self.rot_offset, self.rot_offset_vel = decay(self.rot_offset, self.rot_offset_vel, self.transition_halflife, dt)
         self.pos_offset, self.pos_offset_vel = decay(self.pos_offset, self.pos_offset_vel, self.transition_halflife, dt)
         root_rel, rot = self._local_pose()
-        c, s = self.yaw.cos(), self.yaw.sin()
-        root_w = self.origin + torch.stack((c * root_rel[0] - s * root_rel[1], s * root_rel[0] + c * root_rel[1],
-                                            root_rel[2]))
+        root_w = self.origin + from_ground(root_rel, self._heading())
         rot = rot.clone()
         rot[0] = quat_mul(yaw_quat(self.yaw), rot[0])
         return root_w, rot

@@ -29,7 +29,7 @@ from supertrack.character.reference import Reference, joint_targets
 from supertrack.learn.features import local
 from supertrack.math.quat import quat_angle
 from supertrack.sim.shard import GymShard
-from supertrack.sim.step import GymConfig, Policy, has_diverged, has_fallen
+from supertrack.sim.step import GymConfig, Policy, has_failed
 from supertrack.state import BodyState
 
 SURVIVAL_TIMES_S = (5, 10, 30, 60)
@@ -69,7 +69,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
             shard.control(policy)
             sim = shard.advance()
             age += alive.long()
-            fallen = has_fallen(sim.pos, kin_next.pos[:, head, 2], head, age, gym_cfg) | has_diverged(sim.pos)
+            fallen = has_failed(sim.pos, kin_next.pos, head, age, gym_cfg)
             ok = alive & ~fallen
             _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
             alive &= ~fallen

@@ -76,6 +76,12 @@ def has_diverged(sim_pos: Tensor) -> Tensor:
     return ~torch.isfinite(sim_pos).all(-1).all(-1)
 
 
+def has_failed(sim_pos: Tensor, kin_next_pos: Tensor, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
+    """The evaluation's end of an episode: fallen (against the reference it tracked, ``kin_next_pos
+    [N, B, 3]``) or diverged. ``-> [N]``."""
+    return has_fallen(sim_pos, kin_next_pos[:, head, 2], head, length, cfg) | has_diverged(sim_pos)
+
+
 @dataclass
 class Targets:
     """What :meth:`StepMaths.targets` gives: the PD targets ``rot [N, J, 4]`` (each joint in its

@@ -22,7 +22,7 @@ import torch
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
-from supertrack.sim.step import has_diverged, has_fallen
+from supertrack.sim.step import has_failed
 from supertrack.state import BodyState
 
 
@@ -109,9 +109,7 @@ class LiveCharacter:
         self._predict(start, targets.rot, targets.vel)
         self.frames_alive += 1
         age = torch.tensor([self.frames_alive])
-        head = self.run.character.head
-        if bool((has_fallen(sim.pos, kin_next.pos[:, head, 2], head, age, self.run.config.gym)
-                 | has_diverged(sim.pos))[0]):
+        if bool(has_failed(sim.pos, kin_next.pos, self.run.character.head, age, self.run.config.gym)[0]):
             self.falls += 1
             self.restart()
             return False
