@@ -108,7 +108,8 @@ def quantize_int8(src: str | Path, dst: str | Path, bodies: int) -> None:
 
     Weights use 7 of the 8 bits (``reduce_range``): on x86 CPUs without VNNI (AVX2 ones, the AMD EPYC
     of this project's machines among them) ONNX Runtime's u8 x s8 products otherwise saturate, and
-    a test policy's PD targets were 0.27 off fp32's (largest quaternion component) against 0.016 with 7-bit weights."""
+    the int8 test's policy's PD targets were 0.27 off fp32's (largest quaternion component; the test's bound
+    is 0.03), and within the bound with 7-bit weights."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 

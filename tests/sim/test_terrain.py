@@ -31,7 +31,7 @@ def ray_height(m: mujoco.MjModel, d: mujoco.MjData, x: float, y: float) -> float
 
 def test_heights_match_mujocos_ray_cast_everywhere():
     """At 300 random points (and at every sample), height_at is the height at which mj_ray meets the field:
-    the same triangles, not a bilinear blend (which differs by up to 7 mm on this field)."""
+    the same triangles, not a bilinear blend of the four samples around a point."""
     heights = make_heights(SMALL)
     m, d = model_of(heights, SMALL)
     rng = np.random.default_rng(0)
