@@ -323,20 +323,23 @@ def test_shard_clocks_count_only_gym_steps(character: Character, cyclic_ref: Ref
 def test_the_last_shard_steps_on_all_threads_with_the_same_results(character: Character, once_ref: Reference,
                                                                     monkeypatch: pytest.MonkeyPatch):
     """Once the other shard is done with its steps, the last one's physics runs on the gym's thread pool
-    (here shard 0, whose own physics is slowed); the episodes are bit for bit those of a gym that never
-    does."""
+    (here shard 0, whose own physics waits until shard 1 is done: a slow core, without a race on the
+    machine's load); the episodes are bit for bit those of a gym that never does."""
     import time
 
     import supertrack.sim.shard as shard_module
 
     pooled: list[int] = []
     plain = shard_module.run_physics
+    tails: list = []  # the gym's Tail, once built
 
     def run_physics(pool, models, *args):
         if pool is not None:
             pooled.append(len(models))
-        elif len(models) == 5:  # shard 0 of 9 characters in 2 threads (5 and 4): a slow core
-            time.sleep(0.004)
+        elif len(models) == 5 and tails:  # shard 0 of 9 characters in 2 threads (5 and 4)
+            deadline = time.monotonic() + 10.0
+            while tails[0].running > 1 and time.monotonic() < deadline:
+                time.sleep(0.001)
         plain(pool, models, *args)
 
     monkeypatch.setattr(shard_module, "run_physics", run_physics)
@@ -347,6 +350,7 @@ def test_the_last_shard_steps_on_all_threads_with_the_same_results(character: Ch
     episodes = []
     for tail in (True, False):
         gym = Gym(character, once_ref, GymConfig(characters=9, threads=2, max_frames=12, seed=3))
+        tails[:] = [gym.tail] if tail else []
         if not tail:
             for shard in gym.shards:
                 shard.tail = None
