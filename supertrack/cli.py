@@ -7,6 +7,7 @@ measure something print one JSON object as their last line with ``--json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -176,11 +177,44 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     if args.resume and (args.init_from or args.freeze):
         raise SupertrackError("--resume continues a run from its own checkpoint: --init-from and --freeze start one")
+    args.set = [f"gym.terrain.{key}={value}" for key, value in _terrain_changes(args).items()] + (args.set or [])
     out, cfg, char, ref = _prepare_run(args, load_yaml, new_run)
     print(f"train: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
           f"{cfg.gym.characters} characters; run folder {out}", flush=True)
     trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
     _finish_training(trainer, args, out)
+
+
+def _add_terrain_args(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument("--terrain", choices=["flat", "rough"], default=None,
+                   help=f"the ground: flat, or rough (a seeded heightfield, paper §4.2) (default {default})")
+    p.add_argument("--terrain-amplitude", type=float, default=None, metavar="M",
+                   help="rough ground's highest bump and deepest dip, m (default 0.05)")
+    p.add_argument("--terrain-seed", type=int, default=None, help="rough ground's seed (default 0)")
+
+
+def _terrain_changes(args: argparse.Namespace) -> dict:
+    """The terrain settings that ``--terrain``, ``--terrain-amplitude`` and ``--terrain-seed`` give."""
+    given = {"kind": args.terrain, "amplitude": args.terrain_amplitude, "seed": args.terrain_seed}
+    return {key: value for key, value in given.items() if value is not None}
+
+
+def _with_terrain(gym_cfg, args: argparse.Namespace):
+    """``gym_cfg`` on the ground the terrain flags ask for (its own where they ask for none)."""
+    from dataclasses import replace
+
+    terrain = replace(gym_cfg.terrain, **_terrain_changes(args))
+    try:
+        terrain.validate()
+    except ValueError as e:
+        raise SupertrackError(str(e)) from None
+    return replace(gym_cfg, terrain=terrain)
+
+
+def _terrain_tag(gym_cfg) -> str:
+    """``""`` on flat ground, else e.g. ``"_rough5cm"`` (for file names)."""
+    t = gym_cfg.terrain
+    return "" if t.kind == "flat" else f"_{t.kind}{100 * t.amplitude:g}cm" + (f"s{t.seed}" if t.seed else "")
 
 
 # -- eval -----------------------------------------------------------------------------------
@@ -208,8 +242,13 @@ def cmd_eval(args: argparse.Namespace) -> None:
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
     if note:
         print(f"note: {note}", flush=True)
+    gym_cfg = _with_terrain(gym_cfg, args)
     cfg = EvalConfig(args.episodes, args.max_seconds, args.seed)
     head = {"policy": name, "run": args.run, "clips": ref.names, **({"data_note": note} if note else {})}
+    if gym_cfg.terrain.kind != "flat":
+        head["terrain"] = dataclasses.asdict(gym_cfg.terrain)
+        print(f"eval: on {gym_cfg.terrain.kind} ground, amplitude {gym_cfg.terrain.amplitude:g} m, wavelength "
+              f"{gym_cfg.terrain.wavelength:g} m, seed {gym_cfg.terrain.seed}", flush=True)
     if args.per_clip:
         print(f"eval: {name} policy on each of {len(ref.names)} clips alone, {args.episodes} episodes each, up to "
               f"{args.max_seconds:.0f} s", flush=True)
@@ -220,7 +259,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
               f"{args.max_seconds:.0f} s", flush=True)
         result = {**head, **evaluate(char, ref, policy, gym_cfg, cfg, progress=lambda m: print(m, flush=True))}
     if args.run is not None and not args.no_plots:
-        _eval_plots(result, args, name)
+        _eval_plots(result, args, name + _terrain_tag(gym_cfg))
     if args.per_clip:
         for tag, row in result["per_tag"].items():
             print(f"tag {tag:<24} ({row['clips']} clips) {per_clip_line(row)}")
@@ -256,6 +295,7 @@ def cmd_render(args: argparse.Namespace) -> None:
 
     _setup_threads(1)
     run = open_run(args.run)
+    run.config.gym = _with_terrain(run.config.gym, args)
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
     path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True))
     print(f"wrote {path}")
@@ -269,10 +309,23 @@ def cmd_view(args: argparse.Namespace) -> None:
     from supertrack.viz.view import Viewer
 
     _setup_threads(1)
-    run = open_run(args.run, args.data, getattr(args, "checkpoint", None))
+    if args.control and (args.data or args.clip):
+        raise SupertrackError("--control steers a motion-matching controller on its database: no --data or --clip")
+    run = open_run(args.run, args.control or args.data, getattr(args, "checkpoint", None))
     if run.data_note:
         print(f"note: {run.data_note}", flush=True)
-    live = LiveCharacter(run, args.clip)
+    if args.control:
+        from supertrack.control.live import SteeredCharacter
+        from supertrack.control.matcher import MotionMatcher
+        from supertrack.mocap.database import load_database
+
+        matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
+                                search_every=args.search_every)
+        live = SteeredCharacter(run, matcher)
+        print(f"view: steering a motion-matching controller on {args.control} ({len(matcher.db.features):,} "
+              "matchable frames): keys W A S D on the page (shift runs, X stops), or its buttons", flush=True)
+    else:
+        live = LiveCharacter(run, args.clip)
     viewer = Viewer(live, host=args.host, port=args.port)
     print(f"view: {args.run} ({run.algorithm}, iteration {run.iteration}) on {len(live.clips)} clip(s), live at "
           f"http://localhost:{viewer.port} (from another machine: ssh -L {viewer.port}:localhost:{viewer.port} "
@@ -521,21 +574,26 @@ def _add_learning_parser(bench) -> None:
     bl.set_defaults(fn=cmd_bench_learning)
 
 
+def _match_config(joints: str | None):
+    """The motion-matching joints of ``--joints`` (five names), or LaFAN1's."""
+    from supertrack.control.features import MatchConfig
+
+    if not joints:
+        return MatchConfig()
+    names = [n.strip() for n in joints.split(",")]
+    if len(names) != 5 or not all(names):
+        raise SupertrackError(f"--joints {joints!r}: give five names, HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT")
+    return MatchConfig(*names)
+
+
 def cmd_control_record(args: argparse.Namespace) -> None:
     import time
 
-    from supertrack.control.features import MatchConfig
     from supertrack.control.matcher import MotionMatcher, RandomPlayer, record
     from supertrack.mocap.bvh import write_bvh
     from supertrack.mocap.database import load_database
 
-    cfg = MatchConfig()
-    if args.joints:
-        names = [n.strip() for n in args.joints.split(",")]
-        if len(names) != 5 or not all(names):
-            raise SupertrackError(f"--joints {args.joints!r}: give five names, HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,"
-                                  "RIGHT_FOOT")
-        cfg = MatchConfig(*names)
+    cfg = _match_config(args.joints)
     if args.minutes <= 0:
         raise SupertrackError(f"--minutes {args.minutes:g}: more than 0")
     db = load_database(args.data)
@@ -725,6 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="policy-body: train only the policy's last layer (fine-tuning with --init-from)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a setting, e.g. --set policy.lr=1e-4 --set keep_fraction=0.5 --set policy_lag=8")
+    _add_terrain_args(tr, "flat; --set gym.terrain.wavelength=... and the others")
     tr.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     tr.set_defaults(fn=cmd_train)
 
@@ -742,6 +801,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", default=None,
                     help="evaluate this checkpoint of the run instead of its last: best (RUN/best.pt, kept when "
                          "the training curve peaked), a file in RUN/snapshots/, or a path")
+    _add_terrain_args(ev, "the run's own")
     ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ev.set_defaults(fn=cmd_eval)
 
@@ -750,6 +810,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif")
     rd.add_argument("--seconds", type=float, default=10.0, help="length (default 10)")
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
+    _add_terrain_args(rd, "the run's own")
     rd.set_defaults(fn=cmd_render)
 
     vw = sub.add_parser("view", help="a web page with the policy tracking a clip live, the mocap as a ghost")
@@ -760,6 +821,12 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--port", type=int, default=8080, help="port of the page (default 8080)")
     vw.add_argument("--host", default="0.0.0.0", help="address to serve on (default 0.0.0.0: every interface)")
     vw.add_argument("--seconds", type=float, default=None, help="stop after this long (default: at Ctrl-C)")
+    vw.add_argument("--control", default=None, metavar="SPEC",
+                    help="steer a motion-matching controller on this locomotion database (a data spec of BVH takes on "
+                         "the run's skeleton) from the page; the character tracks its output live")
+    vw.add_argument("--joints", default=None, help="with --control: HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT "
+                                                   "(default LaFAN1's)")
+    vw.add_argument("--search-every", type=int, default=10, help="with --control: frames between searches (default 10)")
     vw.set_defaults(fn=cmd_view)
 
     rw = sub.add_parser("render-world-model", help="the world model's open-loop prediction beside the simulation")

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import shutil
+import socket
 from pathlib import Path
 
 import pytest
@@ -148,3 +151,32 @@ def skeleton() -> Skeleton:
 @pytest.fixture
 def clip() -> Clip:
     return synthetic_clip()
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")  # for the viewer's page tests
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def untrained_run(clip, tmp_path: Path):
+    """An untrained run of the synthetic character (its policy starts near plain PD) on two copies of the clip."""
+    from supertrack.character.from_skeleton import build_from_skeleton
+    from supertrack.character.reference import build_reference
+    from supertrack.eval.run import Run
+    from supertrack.learn.config import preset
+    from supertrack.learn.features import fit_stats
+    from supertrack.learn.networks import NetConfig
+    from supertrack.learn.trainer import build_models
+
+    character = build_from_skeleton(clip.skeleton, "synthetic", [clip])
+    ref = build_reference([clip, dataclasses.replace(clip, name="second")], character)
+    cfg = preset("cpu")
+    cfg.policy.net = cfg.world_model.net = NetConfig(2, 32)
+    cfg.gym.compile = False
+    torch.manual_seed(0)
+    return Run(tmp_path, cfg, character, ref, build_models(cfg, character, fit_stats(ref, character)), 0, 0)

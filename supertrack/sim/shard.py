@@ -29,6 +29,7 @@ from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
 from supertrack.sim.step import START_POOL, Ends, GymConfig, Placement, Policy, StepMaths, Targets, zero_policy
+from supertrack.sim.terrain import with_terrain
 from supertrack.state import BodyState, FrameLayout
 
 
@@ -123,6 +124,9 @@ def _geom_lowest(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) 
     return float(low.min())
 
 
+GROUND_CLEARANCE = 1e-4  # m: how far above a bump of the terrain a start's lowest geom is put
+
+
 class GymShard:
     """Characters tracking a :class:`Reference`, stepped in the calling thread; see the module
     docstring. :class:`Gym` runs one shard per thread."""
@@ -134,13 +138,14 @@ class GymShard:
         self.ref = reference
         self.cfg = config
         n = characters
-        base = mujoco.MjModel.from_xml_string(character.mjcf)
+        base = mujoco.MjModel.from_xml_string(with_terrain(character.mjcf, config.terrain))
         if abs(base.opt.timestep * self.cfg.substeps * reference.fps - 1.0) > 1e-6:
             raise ValueError("physics step x substeps must equal the reference frame time")
         self.model = base
         self.models = [copy.copy(base) for _ in range(n)]
         self._springs = [m.qpos_spring[7:] for m in self.models]  # views into each model's memory
         self.data = mujoco.MjData(base)
+        self._ground = base.geom_bodyid == 0  # [ngeom] the world's geoms: the floor or the terrain's copies
         self.kin = kinematics or Kinematics(character)
         self.lift = reference_lift(base, self.kin, reference) if lift is None else lift
         self.maths = maths or StepMaths(self.kin, reference, self.lift, config)
@@ -210,11 +215,46 @@ class GymShard:
         if self.sim is None:  # every character, at construction (copies: the rows may be the pool's)
             self.sim, self._kin_now = placed.sim.map(torch.clone), placed.kin.map(torch.clone)
             self._next = placed.next.map(torch.clone)
-            return
-        for name in ("pos", "vel", "rot", "ang"):
-            getattr(self.sim, name)[idx] = getattr(placed.sim, name)
-            getattr(self._kin_now, name)[idx] = getattr(placed.kin, name)
-        self._next[idx] = placed.next
+        else:
+            for name in ("pos", "vel", "rot", "ang"):
+                getattr(self.sim, name)[idx] = getattr(placed.sim, name)
+                getattr(self._kin_now, name)[idx] = getattr(placed.kin, name)
+            self._next[idx] = placed.next
+        if self.maths.ground is not None:
+            self.sim.pos[idx, :, 2] += torch.from_numpy(self._clear_of_ground(ids)).float()[:, None]
+
+    def _clear_of_ground(self, ids: np.ndarray) -> np.ndarray:
+        """Raise characters ``ids`` (their state rows) until no geom is inside the terrain, by MuJoCo's
+        own contacts with it (a reference pose raised onto the ground under its root can still have a
+        foot inside a bump); the heights they rose by ``[n]``."""
+        m, d, spec = self.model, self.data, mujoco.mjtState.mjSTATE_FULLPHYSICS
+        rises = np.zeros(len(ids))
+        for k, i in enumerate(ids):
+            for _ in range(4):
+                mujoco.mj_setState(m, d, self.state[i], spec)
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_collision(m, d)
+                depth = max((-float(c.dist) for c in d.contact[: d.ncon] if self._ground[c.geom1] or
+                             self._ground[c.geom2]), default=0.0)
+                if depth <= GROUND_CLEARANCE:
+                    break
+                self.state[i, 3] += depth + GROUND_CLEARANCE  # the root's z in qpos (after the time)
+                rises[k] += depth + GROUND_CLEARANCE
+        return rises
+
+    def place_pose(self, idx: Tensor, here: KinematicFrame, nxt: KinematicFrame) -> None:
+        """Put characters ``idx`` in given reference poses ``here`` (``K [n, B]``, a live controller's,
+        say; ``nxt`` one frame on), lifted clear of the floor; their clip clocks start again at 0."""
+        lift = pose_lift(self.models[0], self.kin, here)
+        self._put(idx, self.clip[idx].clone(), torch.zeros_like(idx), self.maths.place_pose(here, nxt, lift))
+
+    def track(self, now: KinematicFrame, nxt: KinematicFrame) -> None:
+        """Track given reference frames from here on instead of the clips': ``now`` (``K [N, B]``, the
+        frame the characters are at) and ``nxt`` (``K_next``, what the next :meth:`control` targets):
+        a live controller's output, one frame at a time. Call after each :meth:`advance`. (Copies: a
+        restart writes into the shard's frames.)"""
+        ground = self.maths.on_ground
+        self._kin_now, self._next = ground(now).kin.map(torch.clone), ground(nxt).map(torch.clone)
 
     def coordinates(self) -> tuple[Tensor, Tensor]:
         """Views of every character's ``qpos [N, nq]`` and ``qvel [N, nv]`` in the state array."""
@@ -229,7 +269,7 @@ class GymShard:
     # -- stepping ----------------------------------------------------------------------------
     def kinematic(self, offset: int = 0) -> KinematicFrame:
         """Reference at each character's time plus ``offset`` frames (``K [N, B]``, joint rotations and velocities)."""
-        return self.ref.lookup(self.clip, self.t + offset)
+        return self.maths.on_ground(self.ref.lookup(self.clip, self.t + offset))
 
     @torch.no_grad()
     def step(self, policy: Policy = zero_policy,
@@ -344,11 +384,16 @@ class GymShard:
 
 def reference_lift(model: mujoco.MjModel, kin: Kinematics, ref: Reference) -> Tensor:
     """``[F]`` height to add to each reference frame so that no geom is below the floor."""
+    return pose_lift(model, kin, KinematicFrame(ref.state, ref.joint_rot, ref.joint_vel))
+
+
+def pose_lift(model: mujoco.MjModel, kin: Kinematics, frames: KinematicFrame) -> Tensor:
+    """``[F]`` height to add to each of ``frames`` (``[F, B]``) so that no geom is below the floor."""
     data = mujoco.MjData(model)
     geoms = np.nonzero(model.geom_bodyid > 0)[0]
-    qpos, _ = kin.joint_coordinates(ref.state[:, 0], ref.joint_rot.double(), ref.joint_vel.double())
-    lift = np.zeros(ref.num_frames)
-    for f in range(ref.num_frames):
+    qpos, _ = kin.joint_coordinates(frames.kin[:, 0], frames.joint_rot.double(), frames.joint_vel.double())
+    lift = np.zeros(qpos.shape[0])
+    for f in range(qpos.shape[0]):
         data.qpos[:] = qpos[f].numpy()
         mujoco.mj_kinematics(model, data)
         lift[f] = max(0.0, -_geom_lowest(model, data, geoms))

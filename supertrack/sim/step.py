@@ -18,7 +18,7 @@ Per control step (METHOD.md §4):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -27,6 +27,7 @@ from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
 from supertrack.errors import SupertrackError
 from supertrack.math.targets import ALPHA, TARGETS, masked_pd_targets
+from supertrack.sim.terrain import TerrainConfig, height_at, make_heights
 from supertrack.state import BodyState, FrameLayout
 
 START_POOL = 1024  # random starts a shard draws and places at a time
@@ -56,12 +57,17 @@ class GymConfig:
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
     compile: bool = False  # torch.compile the step's maths (StepMaths: faster steps, ~1 min to start)
     seed: int = 0
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
 
 
 def check_gym(cfg: GymConfig) -> None:
     """Refuse gym settings with no meaning, naming the setting."""
     if cfg.targets not in TARGETS:
         raise SupertrackError(f"gym.targets={cfg.targets!r}: one of {list(TARGETS)}")
+    try:
+        cfg.terrain.validate()
+    except ValueError as e:
+        raise SupertrackError(f"gym.{e}") from None
 
 
 def has_fallen(sim_pos: Tensor, ref_head_z: Tensor, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
@@ -159,6 +165,8 @@ class StepMaths:
         self.ref = ref
         self.lift = lift  # [F] height that lifts each reference frame clear of the floor
         self.cfg = cfg
+        # The terrain's heights [S, S] (None: flat ground), for the ground under the reference.
+        self.ground = None if cfg.terrain.kind == "flat" else torch.tensor(make_heights(cfg.terrain))
         self.frame_layout = FrameLayout(kin.character.num_bodies, kin.character.num_joints)
         self.compiled = compile = cfg.compile
         wrap = (lambda f: torch.no_grad()(torch.compile(f, dynamic=False))) if compile else torch.no_grad()
@@ -192,15 +200,34 @@ class StepMaths:
         capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fallen)
         failed = fallen | has_diverged(sim.pos)
         timed_out = (clip_end | capped) & ~failed
-        return Advanced(sim, ref.lookup(clip, t + 1), Ends(failed | timed_out, fallen, failed, timed_out))
+        return Advanced(sim, self.on_ground(ref.lookup(clip, t + 1)), Ends(failed | timed_out, fallen, failed,
+                                                                          timed_out))
+
+    def on_ground(self, frame: KinematicFrame) -> KinematicFrame:
+        """Reference frames (mocap of flat ground) raised onto the terrain: every body by the ground's
+        height under the root, so that heights and falls measure against the ground below (paper
+        §4.2). On flat ground, ``frame`` itself."""
+        if self.ground is None:
+            return frame
+        rise = height_at(self.ground, self.cfg.terrain.cell, frame.kin.pos[:, 0, :2].double()).float()  # [N]
+        kin = frame.kin
+        up = torch.zeros_like(kin.pos)
+        up[..., 2] = rise[:, None]
+        return KinematicFrame(BodyState(kin.pos + up, kin.vel, kin.rot, kin.ang), frame.joint_rot, frame.joint_vel)
 
     def _place(self, clip: Tensor, frame: Tensor) -> Placement:
-        here = self.ref.lookup(clip, frame)
         row, _ = self.ref.frame_index(clip, frame)
+        return self.place_pose(self.ref.lookup(clip, frame), self.ref.lookup(clip, frame + 1), self.lift[row])
+
+    def place_pose(self, here: KinematicFrame, nxt: KinematicFrame, lift: Tensor) -> Placement:
+        """``place_pose(K, K_next, lift [N]) -> Placement``: the pose of given reference frames (a live
+        controller's, say; as on flat ground), its root raised by ``lift`` (on terrain, from the ground
+        under it: the shard then lifts it clear of the bumps); eager (no clip in it to compile for)."""
+        here, nxt = self.on_ground(here), self.on_ground(nxt)
         root = here.kin[:, 0].map(torch.Tensor.double)
-        root.pos[:, 2] += self.lift[row].double()
+        root.pos[:, 2] += lift.double()
         qpos, qvel = self.kin.joint_coordinates(root, here.joint_rot.double(), here.joint_vel.double())
-        return Placement(qpos, qvel, self._read(qpos, qvel), here.kin, self.ref.lookup(clip, frame + 1))
+        return Placement(qpos, qvel, self._read(qpos, qvel), here.kin, nxt)
 
     def place(self, clip: Tensor, frame: Tensor) -> Placement:
         """``place(clip [N], frame [N]) -> Placement``: the reference pose of each ``(clip, frame)``."""

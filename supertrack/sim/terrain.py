@@ -5,7 +5,11 @@ The heights are white noise smoothed to a chosen ``wavelength`` (a Gaussian filt
 frequency domain, so the bumps are about that wide), shifted to mean zero and scaled so that the
 highest bump or deepest dip is ``amplitude``. They sample a square of side ``size`` centred on the
 origin every ``cell`` metres; ``heights[r, c]`` lies at ``x = -size/2 + c * cell``,
-``y = -size/2 + r * cell``.
+``y = -size/2 + r * cell``. The field is periodic (the filter works on the torus; the last row and
+column repeat the first), so copies of it side by side join without a seam: the ground is
+``tiles x tiles`` copies of the square (one heightfield asset, a geom per copy), the centre one at
+the origin, enough for a minute-long episode that starts near the origin. Past the last copy
+there is no ground.
 
 MuJoCo draws and collides a heightfield as two triangles a cell, split along the diagonal from
 sample ``(r, c)`` to ``(r + 1, c + 1)``; :func:`height_at` interpolates on those same triangles,
@@ -34,6 +38,7 @@ class TerrainConfig:
     size: float = 40.0  # m: side of the square patch, centred on the origin
     cell: float = 0.1  # m between height samples
     seed: int = 0
+    tiles: int = 9  # copies of the square along each side (odd: one is centred on the origin)
 
     def validate(self) -> None:
         if self.kind not in KINDS:
@@ -44,6 +49,9 @@ class TerrainConfig:
             raise ValueError("terrain: amplitude, wavelength and cell must be above 0, and size at least 4 cells "
                              f"(got amplitude {self.amplitude}, wavelength {self.wavelength}, size {self.size}, "
                              f"cell {self.cell})")
+        if self.tiles < 1 or self.tiles % 2 == 0:
+            raise ValueError(f"terrain.tiles ({self.tiles}) must be odd and at least 1: one copy is centred on the "
+                             "origin")
         if self.wavelength < 2 * self.cell:
             raise ValueError(f"terrain.wavelength ({self.wavelength} m) must be at least 2 cells "
                              f"({2 * self.cell} m): shorter bumps fall between the samples")
@@ -60,19 +68,22 @@ def make_heights(cfg: TerrainConfig) -> np.ndarray:
     n = cfg.samples
     if cfg.kind == "flat":
         return np.zeros((n, n))
-    noise = np.random.default_rng(cfg.seed).standard_normal((n, n))
-    k = 2 * np.pi * np.fft.fftfreq(n, d=cfg.cell)  # rad / m along each axis
+    period = n - 1  # samples in one period: the last row and column repeat the first
+    noise = np.random.default_rng(cfg.seed).standard_normal((period, period))
+    k = 2 * np.pi * np.fft.fftfreq(period, d=cfg.cell)  # rad / m along each axis
     k2 = k[:, None] ** 2 + k[None, :] ** 2
     sigma = cfg.wavelength / (2 * np.pi)  # a Gaussian bump of this standard deviation is ~wavelength wide
     smooth = np.fft.ifft2(np.fft.fft2(noise) * np.exp(-0.5 * k2 * sigma**2)).real
     smooth -= smooth.mean()
-    return smooth * (cfg.amplitude / np.abs(smooth).max())
+    smooth *= cfg.amplitude / np.abs(smooth).max()
+    return np.pad(smooth, ((0, 1), (0, 1)), mode="wrap")
 
 
 def hfield_xml(heights: np.ndarray, cfg: TerrainConfig, name: str = "terrain") -> tuple[str, str]:
-    """``(asset, geom)``: the MJCF ``<hfield>`` holding ``heights`` and the ``<geom>`` that places it,
-    so that the ground at sample ``(r, c)`` is exactly ``heights[r, c]`` (MuJoCo rescales the
-    elevation to [0, 1]; the geom's height and the field's vertical size undo that)."""
+    """``(asset, geoms)``: the MJCF ``<hfield>`` holding ``heights`` and the ``cfg.tiles ** 2``
+    ``<geom>`` that place its copies (the centre one named ``name``, the others ``name_i_j``), so that
+    the ground at sample ``(r, c)`` is exactly ``heights[r, c]`` (MuJoCo rescales the elevation to
+    [0, 1]; the geoms' height and the field's vertical size undo that)."""
     lo, hi = float(heights.min()), float(heights.max())
     span = max(hi - lo, 1e-6)
     half = (heights.shape[1] - 1) * cfg.cell / 2, (heights.shape[0] - 1) * cfg.cell / 2
@@ -80,9 +91,14 @@ def hfield_xml(heights: np.ndarray, cfg: TerrainConfig, name: str = "terrain") -
     elevation = " ".join(f"{v:.7g}" for v in heights[::-1].ravel())
     asset = (f'<hfield name="{name}" nrow="{heights.shape[0]}" ncol="{heights.shape[1]}" '
              f'size="{half[0]:.9g} {half[1]:.9g} {span:.9g} 0.1" elevation="{elevation}"/>')
-    geom = (f'<geom name="{name}" type="hfield" hfield="{name}" pos="0 0 {lo:.9g}" contype="1" conaffinity="2" '
-            f'rgba="0.8 0.8 0.8 1"/>')
-    return asset, geom
+    step, mid = (heights.shape[1] - 1) * cfg.cell, cfg.tiles // 2
+    geoms = []
+    for i in range(cfg.tiles):
+        for j in range(cfg.tiles):
+            label = name if (i, j) == (mid, mid) else f"{name}_{i}_{j}"
+            geoms.append(f'<geom name="{label}" type="hfield" hfield="{name}" pos="{(j - mid) * step:.9g} '
+                         f'{(i - mid) * step:.9g} {lo:.9g}" contype="1" conaffinity="2" rgba="0.8 0.8 0.8 1"/>')
+    return asset, "".join(geoms)
 
 
 def with_terrain(mjcf: str, cfg: TerrainConfig) -> str:
@@ -96,7 +112,7 @@ def with_terrain(mjcf: str, cfg: TerrainConfig) -> str:
     floor = world.find("geom[@name='floor']") if world is not None else None
     if floor is None:
         raise ValueError("the MJCF has no geom named 'floor' to replace with the terrain")
-    asset_xml, geom_xml = hfield_xml(make_heights(cfg), cfg, name="floor")
+    asset_xml, geoms_xml = hfield_xml(make_heights(cfg), cfg, name="floor")
     asset = root.find("asset")
     if asset is None:
         asset = ET.Element("asset")
@@ -104,17 +120,18 @@ def with_terrain(mjcf: str, cfg: TerrainConfig) -> str:
     asset.append(ET.fromstring(asset_xml))
     index = list(world).index(floor)
     world.remove(floor)
-    world.insert(index, ET.fromstring(geom_xml))
+    for k, geom in enumerate(ET.fromstring(f"<g>{geoms_xml}</g>")):
+        world.insert(index + k, geom)
     return ET.tostring(root, encoding="unicode")
 
 
 def height_at(heights: Tensor, cell: float, xy: Tensor) -> Tensor:
     """The ground's height ``[...]`` under the points ``xy`` ``[..., 2]`` (world metres) on the
-    heightfield ``heights`` ``[S, S]`` centred on the origin: MuJoCo's triangles (see the module
-    docstring). Points past the edge take the height of the edge's nearest point."""
+    heightfield ``heights`` ``[S, S]`` centred on the origin and repeated every ``(S - 1) * cell``
+    metres (see the module docstring): MuJoCo's triangles."""
     rows, cols = heights.shape
     g = (xy + torch.tensor([(cols - 1) * cell / 2, (rows - 1) * cell / 2], dtype=xy.dtype)) / cell
-    gx, gy = g[..., 0].clamp(0, cols - 1), g[..., 1].clamp(0, rows - 1)
+    gx, gy = torch.remainder(g[..., 0], cols - 1), torch.remainder(g[..., 1], rows - 1)
     c0 = gx.floor().clamp(max=cols - 2).long()
     r0 = gy.floor().clamp(max=rows - 2).long()
     u, v = gx - c0, gy - r0  # [0, 1] within the cell, along x and y

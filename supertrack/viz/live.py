@@ -108,15 +108,19 @@ class LiveCharacter:
         sim = shard.advance()
         self._predict(start, targets.rot, targets.vel)
         self.frames_alive += 1
+        self._tracked()
         age = torch.tensor([self.frames_alive])
         if bool(has_failed(sim.pos, kin_next.pos, self.run.character.head, age, self.run.config.gym)[0]):
             self.falls += 1
             self.restart()
             return False
+        return True
+
+    def _tracked(self) -> None:
+        """After each control step: a clip that is not cyclic starts again at its end (the clock runs on)."""
         ref = self.run.reference
         if not bool(ref.cyclic[self.clip]) and int(self.shard.t[0]) >= int(ref.clip_len[self.clip]) - 1:
-            self.shard.place(torch.tensor([0]), torch.tensor([self.clip]), torch.tensor([0]))  # the clock runs on
-        return True
+            self.shard.place(torch.tensor([0]), torch.tensor([self.clip]), torch.tensor([0]))
 
     def _predict(self, start: BodyState, target_rot: torch.Tensor, target_vel: torch.Tensor) -> None:
         """Advance the open-loop prediction one frame with the simulation's targets (from ``start``,

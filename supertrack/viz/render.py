@@ -17,6 +17,7 @@ import numpy as np
 
 from supertrack.character.character import Character
 from supertrack.errors import SupertrackError
+from supertrack.sim.terrain import TerrainConfig, with_terrain
 from supertrack.state import BodyState
 
 GHOST_RGBA = (0.35, 0.65, 1.0, 0.35)
@@ -26,9 +27,11 @@ _GRID = """<texture name="grid" type="2d" builtin="checker" rgb1=".32 .36 .4" rg
 <material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance=".1"/>"""
 
 
-def viz_mjcf(character: Character, puppets: list[tuple[float, float, float, float]]) -> str:
-    """The character's MJCF plus one mocap-body puppet per colour, a grid floor and a skybox."""
-    root = ET.fromstring(character.mjcf)
+def viz_mjcf(character: Character, puppets: list[tuple[float, float, float, float]],
+             terrain: TerrainConfig | None = None) -> str:
+    """The character's MJCF plus one mocap-body puppet per colour, a grid floor (on ``terrain``, the
+    gym's ground) and a skybox."""
+    root = ET.fromstring(with_terrain(character.mjcf, terrain or TerrainConfig()))
     world = root.find("worldbody")
     bodies = [b for b in world.iter("body")]
     for k, rgba in enumerate(puppets):
@@ -43,10 +46,10 @@ def viz_mjcf(character: Character, puppets: list[tuple[float, float, float, floa
         asset = ET.SubElement(root, "asset")
     for el in ET.fromstring(f"<a>{_GRID}</a>"):
         asset.append(el)
-    floor = world.find("geom[@name='floor']")
-    if floor is not None:
-        floor.set("material", "grid")
-        floor.attrib.pop("rgba", None)
+    for floor in world.findall("geom"):
+        if floor.get("name", "").startswith("floor"):  # the plane, or each copy of the terrain
+            floor.set("material", "grid")
+            floor.attrib.pop("rgba", None)
     visual = ET.SubElement(root, "visual")
     ET.SubElement(visual, "global", offwidth="1280", offheight="960")
     ET.SubElement(visual, "headlight", ambient=".45 .45 .45", diffuse=".5 .5 .5")
@@ -57,10 +60,10 @@ class Scene:
     """A renderer for one character and its puppets; ``frame(...)`` returns an RGB image."""
 
     def __init__(self, character: Character, puppets: int = 1, width: int = 640, height: int = 480,
-                 colours: list[tuple[float, float, float, float]] | None = None):
+                 colours: list[tuple[float, float, float, float]] | None = None, terrain: TerrainConfig | None = None):
         colours = colours or [GHOST_RGBA, PREDICTION_RGBA][:puppets]
         try:
-            self.model = mujoco.MjModel.from_xml_string(viz_mjcf(character, colours))
+            self.model = mujoco.MjModel.from_xml_string(viz_mjcf(character, colours, terrain))
             self.data = mujoco.MjData(self.model)
             self.renderer = mujoco.Renderer(self.model, height, width)
         except Exception as e:  # no GL: say what to install

@@ -47,7 +47,7 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     translucent ghost. A non-cyclic clip that ends restarts from its first frame."""
     shard, c = _shard(run, clip)
     name = run.reference.names[c]
-    scene = Scene(run.character, 1, width, height, [GHOST_RGBA])
+    scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=run.config.gym.terrain)
     fps = run.reference.fps
     every = max(1, int(round(fps / VIDEO_FPS)))
     frames = []

@@ -8,6 +8,9 @@ falls. The character (:class:`~supertrack.viz.live.LiveCharacter`) is stepped by
 60 control steps a second of wall-clock (times the speed); each step's body poses go to every
 open page at once. It needs no display: over SSH, forward the port
 (``ssh -L 8080:localhost:8080 HOST``) and open ``http://localhost:8080``.
+
+With a :class:`~supertrack.control.live.SteeredCharacter` (``view --control``), the panel also
+steers its motion-matching controller: buttons, and viser's hotkeys W A S D (shift runs) and X.
 """
 
 from __future__ import annotations
@@ -16,12 +19,15 @@ import threading
 import time
 
 import numpy as np
+import torch
 
 from supertrack.viz.live import GeomShape, LiveCharacter, character_shapes
 
 GHOST_RGB = (77, 128, 255)
 GHOST_OPACITY = 0.35
 PREDICTION_RGB = (255, 140, 26)
+STEER_MOVES = ("forward", "left", "back", "right", "stop")
+STEER_KEYS = {"W": "forward", "A": "left", "S": "back", "D": "right", "X": "stop"}
 PREDICTION_FRAMES = 32  # each open-loop prediction of the world model, as Fig. 1 and the policy's window
 
 
@@ -60,6 +66,7 @@ class Viewer:
         self.speed = speed
         self.follow = True
         self._step_once = False
+        self.last_move = "stop"  # the stick's last move (a SteeredCharacter)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.steps = 0
@@ -83,6 +90,8 @@ class Viewer:
                 scene.add_mesh_simple(f"/{who}/b{shape.body}/g{k}", vertices, faces, color=rgb, opacity=GHOST_OPACITY,
                                       position=shape.pos, wxyz=shape.quat, cast_shadow=False)
         self._gui()
+        if hasattr(live, "steer"):
+            self._steering_gui()
         self._show()
 
     # -- the panel ---------------------------------------------------------------------------
@@ -140,6 +149,42 @@ class Viewer:
             for f in self.frames.get("prediction", []):
                 f.visible = predict.value
 
+    # -- steering (a SteeredCharacter: the motion-matching controller) --------------------------
+    def _steering_gui(self) -> None:
+        """Buttons and keys that point the controller's stick, as seen from the camera: W A S D (shift
+        runs), X stops. A press sets the stick until the next (viser's hotkeys see presses, not holds)."""
+        gui = self.server.gui
+        buttons = gui.add_button_group("steer (keys W A S D, shift runs, X stops)", STEER_MOVES)
+        run = gui.add_checkbox("run", initial_value=False)
+
+        @buttons.on_click
+        def _(event) -> None:
+            self.steer(event.target.value, run.value, event.client)
+
+        for key, move in STEER_KEYS.items():
+            for shift in (False, True) if move != "stop" else (False,):
+                command = gui.add_command(f"{'run' if shift else 'walk'} {move}" if move != "stop" else "stop",
+                                          hotkey=key, modifier="shift" if shift else None)
+                command.on_trigger(lambda event, move=move, shift=shift: self.steer(move, shift, event.client))
+
+    def steer(self, move: str, run: bool = False, client=None) -> None:
+        """Point the stick ``move`` (one of ``STEER_MOVES``) as seen from ``client``'s camera (None: the
+        follow camera's), walking or running."""
+        if move not in STEER_MOVES:
+            raise ValueError(f"unknown move {move!r}; known: {STEER_MOVES}")
+        forward = np.array([-1.0, 1.0])  # the follow camera looks along (-1, 1)
+        if client is not None:
+            cam = client.camera
+            seen = np.asarray(cam.look_at, dtype=float)[:2] - np.asarray(cam.position, dtype=float)[:2]
+            if np.linalg.norm(seen) > 1e-6:
+                forward = seen
+        fx, fy = forward / np.linalg.norm(forward)
+        direction = {"forward": (fx, fy), "back": (-fx, -fy), "left": (-fy, fx), "right": (fy, -fx),
+                     "stop": (0.0, 0.0)}[move]
+        with self._lock:
+            self.live.steer(torch.tensor(direction, dtype=torch.float64), run)
+        self.last_move = move
+
     # -- stepping ----------------------------------------------------------------------------
     def _show(self) -> None:
         """Send the current poses, the clock and (when following) the camera to every page."""
@@ -151,6 +196,8 @@ class Viewer:
                 poses["prediction"] = predicted
             text = (f"**{live.clips[live.clip]}**: up for {live.alive_s:5.1f} s, {live.falls} "
                     f"fall{'s' if live.falls != 1 else ''}; step {self.steps}, {self.steps_per_s:.0f} a second")
+            if hasattr(live, "steer"):
+                text += f"; heading {live.desired_heading:.0f} deg, {self.last_move}"
         with self.server.atomic():
             for who, (pos, rot) in poses.items():
                 for f, p, q in zip(self.frames[who], pos, rot, strict=True):

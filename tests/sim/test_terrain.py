@@ -10,7 +10,7 @@ import torch
 
 from supertrack.sim.terrain import TerrainConfig, height_at, hfield_xml, make_heights, with_terrain
 
-SMALL = TerrainConfig(kind="rough", amplitude=0.08, wavelength=0.6, size=4.0, cell=0.1, seed=3)
+SMALL = TerrainConfig(kind="rough", amplitude=0.08, wavelength=0.6, size=4.0, cell=0.1, seed=3, tiles=1)
 
 
 def model_of(heights: np.ndarray, cfg: TerrainConfig) -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -44,11 +44,28 @@ def test_heights_match_mujocos_ray_cast_everywhere():
     assert torch.allclose(height_at(torch.tensor(heights), SMALL.cell, grid), torch.tensor(heights), atol=1e-12)
 
 
-def test_points_past_the_edge_take_the_edges_height():
-    heights = torch.tensor(make_heights(SMALL))
-    inside = height_at(heights, SMALL.cell, torch.tensor([[2.0, 0.35], [-2.0, -2.0]], dtype=torch.float64))
-    outside = height_at(heights, SMALL.cell, torch.tensor([[7.0, 0.35], [-9.0, -3.0]], dtype=torch.float64))
-    assert torch.allclose(inside, outside)
+def test_the_field_repeats_and_its_copies_join_without_a_seam():
+    """The last row and column repeat the first; a point a period (the square's side) away has the same height;
+    with 3 x 3 copies, rays on the copies beside the centre meet the ground at height_at's height, across the
+    seams too; the centre copy is the geom named floor."""
+    cfg = TerrainConfig(**{**SMALL.__dict__, "tiles": 3})
+    heights = make_heights(cfg)
+    assert np.array_equal(heights[0], heights[-1]) and np.array_equal(heights[:, 0], heights[:, -1])
+    h = torch.tensor(heights)
+    xy = torch.tensor([[0.37, -1.21], [-1.5, 0.8], [1.999, 0.3]], dtype=torch.float64)
+    for shift in ([4.0, 0.0], [-4.0, 4.0], [8.0, -12.0]):
+        assert torch.allclose(height_at(h, cfg.cell, xy + torch.tensor(shift, dtype=torch.float64)),
+                              height_at(h, cfg.cell, xy), atol=1e-9)
+    m, d = model_of(heights, cfg)
+    assert m.ngeom == 9 and mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "terrain") == 4
+    assert np.allclose(m.geom_pos[4], [0.0, 0.0, heights.min()])
+    rng = np.random.default_rng(1)
+    points = np.concatenate([rng.uniform(-5.9, 5.9, size=(200, 2)), [[2.0, 0.31], [-2.0, 2.0], [1.97, -2.03]]])
+    ours = height_at(h, cfg.cell, torch.tensor(points)).numpy()
+    top, hit = 5.0, np.zeros(1, np.int32)
+    for (x, y), expected in zip(points, ours, strict=True):
+        dist = mujoco.mj_ray(m, d, np.array([x, y, top]), np.array([0.0, 0.0, -1.0]), None, 1, -1, hit)
+        assert hit[0] >= 0 and top - dist == pytest.approx(expected, abs=1e-5), (x, y)
 
 
 def test_heights_are_seeded_of_the_amplitude_and_smoothness_asked():
@@ -58,7 +75,7 @@ def test_heights_are_seeded_of_the_amplitude_and_smoothness_asked():
     assert np.array_equal(a, b) and a.shape == (41, 41)
     other = make_heights(TerrainConfig(**{**SMALL.__dict__, "seed": 4}))
     assert not np.allclose(a, other)
-    assert np.abs(a).max() == pytest.approx(0.08) and abs(a.mean()) < 1e-12
+    assert np.abs(a).max() == pytest.approx(0.08) and abs(a[:-1, :-1].mean()) < 1e-12  # over one period
 
     def slope(wavelength: float) -> float:
         cfg = TerrainConfig(kind="rough", amplitude=0.05, wavelength=wavelength, size=20.0, cell=0.1, seed=0)
@@ -73,6 +90,7 @@ def test_heights_are_seeded_of_the_amplitude_and_smoothness_asked():
     ({"amplitude": 0.0}, "must be above 0"),
     ({"wavelength": 0.1}, "at least 2 cells"),
     ({"size": 0.2}, "at least 4 cells"),
+    ({"tiles": 2}, "must be odd"),
 ])
 def test_bad_settings_name_what_is_wrong(change: dict, message: str):
     with pytest.raises(ValueError, match=message):

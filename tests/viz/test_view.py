@@ -3,40 +3,22 @@ in headless Chromium (Debian's package, which .ci/run installs): the character i
 
 from __future__ import annotations
 
-import dataclasses
-import shutil
-import socket
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import CHROMIUM, free_port
 
-from supertrack.character.from_skeleton import build_from_skeleton
-from supertrack.character.reference import build_reference
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
-from supertrack.learn.config import preset
-from supertrack.learn.features import fit_stats
-from supertrack.learn.networks import NetConfig
-from supertrack.learn.trainer import build_models
 from supertrack.viz.live import LiveCharacter, character_shapes
 from supertrack.viz.view import shape_mesh
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
 
 @pytest.fixture
-def run(clip, tmp_path: Path) -> Run:
-    """An untrained run of the synthetic character (its policy starts near plain PD) on two copies of the clip."""
-    character = build_from_skeleton(clip.skeleton, "synthetic", [clip])
-    ref = build_reference([clip, dataclasses.replace(clip, name="second")], character)
-    cfg = preset("cpu")
-    cfg.policy.net = cfg.world_model.net = NetConfig(2, 32)
-    cfg.gym.compile = False
-    torch.manual_seed(0)
-    return Run(tmp_path, cfg, character, ref, build_models(cfg, character, fit_stats(ref, character)), 0, 0)
+def run(untrained_run: Run) -> Run:
+    return untrained_run
 
 
 def test_shapes_are_the_models_geoms_on_their_bodies(run: Run):
@@ -83,12 +65,6 @@ def test_the_live_character_counts_falls_and_restarts(run: Run):
     assert any(fell) and live.falls == sum(fell) and live.alive_s < 10.0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _character_pixels(png: bytes) -> np.ndarray:
     """``[H, W]`` bool: the character's warm colour (its geoms' tan), not the white page, grey grid or blue ghost."""
     import io
@@ -108,7 +84,7 @@ def test_the_page_draws_the_character_and_it_moves(run: Run):
     playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
     from supertrack.viz.view import Viewer
 
-    viewer = Viewer(LiveCharacter(run), host="127.0.0.1", port=_free_port())
+    viewer = Viewer(LiveCharacter(run), host="127.0.0.1", port=free_port())
     viewer.start()
     try:
         with playwright.sync_playwright() as p:

@@ -1,0 +1,126 @@
+"""The motion-matching controller as a live reference: its frames are the controller's poses on the character,
+one frame after another without seams; the steered character starts (and restarts) in the controller's pose and
+tracks its frames; on the page a key press turns the controller's desired direction."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import CHROMIUM, free_port
+from test_match_features import SYNTHETIC
+from test_matcher import clips
+
+from supertrack.character.from_skeleton import build_from_skeleton
+from supertrack.control.live import RUN_SPEED, WALK_SPEED, ControlledReference, SteeredCharacter
+from supertrack.control.matcher import MotionMatcher
+
+
+def _matcher() -> MotionMatcher:
+    return MotionMatcher(clips(), SYNTHETIC, search_every=10)
+
+
+def test_the_reference_runs_on_the_controllers_poses_without_seams():
+    """``now`` and ``next`` are batch-1 frames of every body; after advance() the new ``now`` is the old ``next``
+    (the same poses and the same central-difference velocities); walking along -Y at 1 m/s, the root's
+    velocity is about that; the stick sets the desired velocity (walk or run speed) and facing, and a zero
+    stick stops without turning."""
+    character = build_from_skeleton(clips()[0].skeleton, "synthetic", clips())
+    ref = ControlledReference(_matcher(), character)
+    b = character.num_bodies
+    assert ref.now.kin.pos.shape == (1, b, 3) and ref.next.joint_rot.shape == (1, character.num_joints, 4)
+    ref.steer(torch.tensor([0.0, -1.0]))
+    assert torch.allclose(ref.desired_vel, torch.tensor([0.0, -WALK_SPEED], dtype=torch.float64))
+    assert float(ref.desired_facing) == pytest.approx(-np.pi / 2)
+    for _ in range(120):
+        before = ref.next
+        ref.advance()
+        for name in ("pos", "vel", "rot", "ang"):
+            assert torch.allclose(getattr(ref.now.kin, name), getattr(before.kin, name), atol=1e-6)
+        assert torch.allclose(ref.now.joint_vel, before.joint_vel, atol=1e-5)
+    root_vel = ref.now.kin.vel[0, 0]
+    assert float(root_vel[1]) == pytest.approx(-1.0, abs=0.35) and abs(float(root_vel[0])) < 0.3
+    ref.steer(torch.tensor([1.0, 0.0]), run=True)
+    assert torch.allclose(ref.desired_vel, torch.tensor([RUN_SPEED, 0.0], dtype=torch.float64))
+    assert float(ref.desired_facing) == pytest.approx(0.0)
+    ref.steer(torch.zeros(2))
+    assert float(ref.desired_vel.norm()) == 0.0 and float(ref.desired_facing) == pytest.approx(0.0)
+
+
+def test_the_steered_character_tracks_the_controller_and_restarts_in_its_pose(untrained_run):
+    """The character starts in the controller's pose (root above the ghost's, by at most the lift that clears the
+    floor); each step the shard tracks the controller's next frame and the ghost is the controller's pose now;
+    a fall puts the character back into the controller's pose of that moment, which has walked on."""
+    live = SteeredCharacter(untrained_run, _matcher())
+    assert live.clips == ["motion matching (steered)"]
+
+    def at_ghost() -> None:
+        sim, ghost = live.bodies()[0][0], live.ghost()[0][0]
+        assert np.allclose(sim[:2], ghost[:2], atol=1e-5) and 0.0 <= sim[2] - ghost[2] < 0.1
+
+    at_ghost()
+    start = live.ghost()[0][0].copy()
+    live.steer(torch.tensor([0.0, -1.0]))
+    for _ in range(30):
+        assert live.step()
+        assert torch.equal(live.shard.kin_next.pos, live.reference.next.kin.pos)
+    assert np.linalg.norm(live.ghost()[0][0][:2] - start[:2]) > 0.2  # the controller walked on
+
+    class Flail(torch.nn.Module):
+        def forward(self, sim, kin_next):
+            return torch.full((sim.pos.shape[0], untrained_run.character.num_joints, 3), 3.0)
+
+    untrained_run.models.policy = Flail()
+    for _ in range(600):
+        if not live.step():
+            break
+    assert live.falls == 1 and live.alive_s == 0.0
+    at_ghost()
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install chromium)")
+def test_a_key_press_on_the_page_turns_the_controllers_desired_direction(untrained_run):
+    """`view --control`'s page in headless Chromium: pressing D (right, as the follow camera sees it) turns the
+    controller's desired facing by -90 degrees from W's (forward), shift+W asks for the run speed, and the
+    page's stop button zeroes the stick."""
+    playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
+    from supertrack.viz.view import Viewer
+
+    live = SteeredCharacter(untrained_run, _matcher())
+    viewer = Viewer(live, host="127.0.0.1", port=free_port())
+    viewer.start()
+
+    def pressed(key: str, move: str) -> None:
+        page.keyboard.press(key)
+        deadline = time.monotonic() + 20
+        while viewer.last_move != move and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert viewer.last_move == move, f"{key} did not reach the controller"
+
+    try:
+        with playwright.sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                        args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            page = browser.new_page(viewport={"width": 640, "height": 480})
+            page.goto(f"http://127.0.0.1:{viewer.port}")
+            page.wait_for_selector("canvas", timeout=60_000)
+            page.get_by_text("steer (keys W A S D").wait_for(timeout=60_000)  # the panel has arrived
+            pressed("w", "forward")
+            forward = live.desired_heading
+            assert float(live.reference.desired_vel.norm()) == pytest.approx(WALK_SPEED)
+            viewer.last_move = ""
+            pressed("d", "right")
+            assert (live.desired_heading - forward + 180) % 360 - 180 == pytest.approx(-90.0, abs=1e-3)
+            viewer.last_move = ""
+            pressed("Shift+W", "forward")
+            assert float(live.reference.desired_vel.norm()) == pytest.approx(RUN_SPEED)
+            page.get_by_role("button", name="stop").click()
+            deadline = time.monotonic() + 20
+            while viewer.last_move != "stop" and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert float(live.reference.desired_vel.norm()) == 0.0
+            browser.close()
+    finally:
+        viewer.stop()
