@@ -146,6 +146,19 @@ def joint_targets(character: Character, kin: BodyState) -> tuple[Tensor, Tensor]
     return joint_rot, joint_vel
 
 
+def poses_on_character(pos: Tensor, rot: Tensor, fps: float, character: Character) -> KinematicFrame:
+    """Reference frames of consecutive body poses ``pos [F, B, 3]``, ``rot [F, B, 4]`` (world, each
+    body the skeleton joint it follows; ``F >= 3``) at their interior frames ``1 .. F - 2``, with
+    velocities by central differences as :func:`clip_on_character`'s: ``[F - 2, B]``. For poses that
+    come one at a time (a live controller's)."""
+    pos, rot = pos.double(), quat_unroll(rot.double(), 0)
+    vel = _central_diff(pos[1:-1], pos[0], pos[-1], fps)
+    ang = _ang_diff(rot[1:-1], rot[0], rot[-1], fps)
+    state = BodyState(pos[1:-1], vel, rot[1:-1], ang)
+    joint_rot, joint_vel = joint_targets(character, state)
+    return KinematicFrame(state.map(torch.Tensor.float), joint_rot.float(), joint_vel.float())
+
+
 def clip_on_character(clip: Clip, character: Character) -> tuple[BodyState, Tensor, Tensor, Tensor]:
     """One clip's reference on ``character``: ``(state [F', B], joint_rot, joint_vel, carry [3])``.
 

@@ -3,8 +3,9 @@ the controller, the controller's poses become the kinematic frames the policy tr
 step at a time, and the simulated character follows them in MuJoCo.
 
 :class:`ControlledReference` turns the controller's output into reference frames on the run's
-character the way ``build_reference`` turns a clip into them: forward kinematics, then velocities
-by central differences, so the controller runs one frame ahead of the frame tracked.
+character the way ``build_reference`` turns a clip into them: forward kinematics of each pose as it
+comes, then velocities by central differences, so the controller runs one frame ahead of the
+frame tracked.
 :class:`SteeredCharacter` is :class:`~supertrack.viz.live.LiveCharacter` with that reference in
 place of the run's clips: ``steer()`` sets the stick; after a fall the character is put back into
 the controller's pose of the moment (the controller walks on).
@@ -19,12 +20,12 @@ import torch
 from torch import Tensor
 
 from supertrack.character.character import Character
-from supertrack.character.reference import KinematicFrame, clip_on_character
+from supertrack.character.reference import KinematicFrame, poses_on_character
 from supertrack.control.matcher import MotionMatcher
 from supertrack.control.trajectory import stick_velocity
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
-from supertrack.mocap.skeleton import Clip
+from supertrack.mocap.skeleton import forward_kinematics
 from supertrack.viz.live import LiveCharacter
 
 WALK_SPEED = 1.0  # m/s with the stick held; the scripted player's (RandomPlayer) slowest and fastest speeds,
@@ -43,6 +44,7 @@ class ControlledReference:
                                   f"controller's skeleton has {joints} joints (is it the run's?)")
         self.matcher = matcher
         self.character = character
+        self._joints = torch.tensor(character.skeleton_joints)
         self.desired_vel = torch.zeros(2, dtype=torch.float64)  # m/s, world ground plane
         self.desired_facing = matcher.yaw.clone()  # rad about +z
         # The last four output poses: frames t - 1 .. t + 2, so that t and t + 1 have central differences.
@@ -65,16 +67,18 @@ class ControlledReference:
         self.now, self.next = self._frames()
 
     def _pose(self) -> tuple[Tensor, Tensor]:
-        return self.matcher.step(self.desired_vel, self.desired_facing)
+        """The controller's next pose, as the world positions ``[B, 3]`` and rotations ``[B, 4]`` of
+        the skeleton joints the character's bodies follow."""
+        root, rot_l = self.matcher.step(self.desired_vel, self.desired_facing)
+        pos_w, rot_w = forward_kinematics(self.matcher.skeleton, root[None].double(), rot_l[None].double())
+        return pos_w[0, self._joints], rot_w[0, self._joints]
 
     def _frames(self) -> tuple[KinematicFrame, KinematicFrame]:
         """Frames t and t + 1 of the four poses, each with its neighbours' central differences."""
-        root = torch.stack([p for p, _ in self._poses])
+        pos = torch.stack([p for p, _ in self._poses])
         rot = torch.stack([q for _, q in self._poses])
-        clip = Clip("controller", self.matcher.skeleton, root, rot, self.matcher.fps, cyclic=False)
-        state, joint_rot, joint_vel, _ = clip_on_character(clip, self.character)
-        frames = KinematicFrame(state, joint_rot, joint_vel)
-        return frames[1:2], frames[2:3]
+        frames = poses_on_character(pos, rot, self.matcher.fps, self.character)
+        return frames[0:1], frames[1:2]
 
 
 class SteeredCharacter(LiveCharacter):

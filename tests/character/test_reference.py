@@ -10,7 +10,7 @@ from conftest import deepmimic_walk, synthetic_clip, synthetic_deepmimic, synthe
 
 from supertrack.character.character import Character
 from supertrack.character.from_skeleton import build_from_skeleton
-from supertrack.character.reference import build_reference, clip_on_character, joint_targets
+from supertrack.character.reference import build_reference, clip_on_character, joint_targets, poses_on_character
 from supertrack.math.quat import quat_from_axis_angle, quat_identity, quat_mul
 from supertrack.mocap.skeleton import Clip, Skeleton, forward_kinematics
 
@@ -204,3 +204,19 @@ def test_the_gyms_joint_targets_are_the_learners(which: str, character: Characte
     ch, ref = (character, build_reference([synthetic_clip()], character)) if which == "synthetic" else hinged_humanoid
     rot, vel = joint_targets(ch, ref.state)
     assert torch.allclose(rot, ref.joint_rot, atol=1e-5) and torch.allclose(vel, ref.joint_vel, atol=1e-4)
+
+
+def test_poses_one_at_a_time_give_the_clips_interior_frames(character: Character):
+    """poses_on_character on the body poses of frames 10-15 of a clip gives clip_on_character's frames 11-14:
+    the same positions, rotations, central-difference velocities and joint targets."""
+    clip = synthetic_clip(30)
+    state, joint_rot, joint_vel, _ = clip_on_character(clip, character)
+    pos_w, rot_w = forward_kinematics(clip.skeleton, clip.root_pos.double(), clip.rot_l.double())
+    idx = torch.tensor(character.skeleton_joints)
+    frames = poses_on_character(pos_w[10:16, idx], rot_w[10:16, idx], clip.fps, character)
+    assert frames.kin.pos.shape == (4, character.num_bodies, 3)
+    for name in ("pos", "vel", "rot", "ang"):
+        assert torch.allclose(getattr(frames.kin, name), getattr(state, name)[11:15], atol=1e-5), name
+    assert torch.allclose(frames.joint_rot, joint_rot[11:15], atol=1e-5)
+    assert torch.allclose(frames.joint_vel, joint_vel[11:15], atol=1e-4)
+
