@@ -201,14 +201,12 @@ def _terrain_changes(args: argparse.Namespace) -> dict:
 
 def _with_terrain(gym_cfg, args: argparse.Namespace):
     """``gym_cfg`` on the ground the terrain flags ask for (its own where they ask for none)."""
-    from dataclasses import replace
-
-    terrain = replace(gym_cfg.terrain, **_terrain_changes(args))
+    terrain = dataclasses.replace(gym_cfg.terrain, **_terrain_changes(args))
     try:
         terrain.validate()
     except ValueError as e:
         raise SupertrackError(str(e)) from None
-    return replace(gym_cfg, terrain=terrain)
+    return dataclasses.replace(gym_cfg, terrain=terrain)
 
 
 def _terrain_tag(gym_cfg) -> str:

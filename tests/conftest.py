@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import shutil
@@ -180,3 +181,23 @@ def untrained_run(clip, tmp_path: Path):
     cfg.gym.compile = False
     torch.manual_seed(0)
     return Run(tmp_path, cfg, character, ref, build_models(cfg, character, fit_stats(ref, character)), 0, 0)
+
+
+@contextlib.contextmanager
+def viewer_page(viewer):
+    """``viewer`` started and its page open in headless Chromium (playwright), the canvas there; both
+    stopped after. Skips without playwright."""
+    try:
+        playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
+        viewer.start()
+        with playwright.sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                        args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            page = browser.new_page(viewport={"width": 640, "height": 480})
+            page.goto(f"http://127.0.0.1:{viewer.port}")
+            page.wait_for_selector("canvas", timeout=60_000)
+            yield page
+            browser.close()
+    finally:
+        viewer.stop()
+

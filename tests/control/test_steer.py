@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import CHROMIUM, free_port
+from conftest import CHROMIUM, free_port, viewer_page
 from test_match_features import SYNTHETIC
 from test_matcher import clips
 
@@ -85,12 +85,10 @@ def test_a_key_press_on_the_page_turns_the_controllers_desired_direction(untrain
     """`view --control`'s page in headless Chromium: pressing D (right, as the follow camera sees it) turns the
     controller's desired facing by -90 degrees from W's (forward), shift+W asks for the run speed, and the
     page's stop button zeroes the stick."""
-    playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
     from supertrack.viz.view import Viewer
 
     live = SteeredCharacter(untrained_run, _matcher())
     viewer = Viewer(live, host="127.0.0.1", port=free_port())
-    viewer.start()
 
     def pressed(key: str, move: str) -> None:
         page.keyboard.press(key)
@@ -99,29 +97,20 @@ def test_a_key_press_on_the_page_turns_the_controllers_desired_direction(untrain
             time.sleep(0.05)
         assert viewer.last_move == move, f"{key} did not reach the controller"
 
-    try:
-        with playwright.sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                        args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-            page = browser.new_page(viewport={"width": 640, "height": 480})
-            page.goto(f"http://127.0.0.1:{viewer.port}")
-            page.wait_for_selector("canvas", timeout=60_000)
-            page.get_by_text("steer (keys W A S D").wait_for(timeout=60_000)  # the panel has arrived
-            pressed("w", "forward")
-            forward = live.desired_heading
-            assert float(live.reference.desired_vel.norm()) == pytest.approx(WALK_SPEED)
-            viewer.last_move = ""
-            pressed("d", "right")
-            turn = (live.desired_heading - forward + 180) % 360 - 180
-            assert turn == pytest.approx(-90.0, abs=2.0)  # within 2 degrees: the follow camera moves with the character
-            viewer.last_move = ""
-            pressed("Shift+W", "forward")
-            assert float(live.reference.desired_vel.norm()) == pytest.approx(RUN_SPEED)
-            page.get_by_role("button", name="stop").click()
-            deadline = time.monotonic() + 20
-            while viewer.last_move != "stop" and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert float(live.reference.desired_vel.norm()) == 0.0
-            browser.close()
-    finally:
-        viewer.stop()
+    with viewer_page(viewer) as page:
+        page.get_by_text("steer (keys W A S D").wait_for(timeout=60_000)  # the panel has arrived
+        pressed("w", "forward")
+        forward = live.desired_heading
+        assert float(live.reference.desired_vel.norm()) == pytest.approx(WALK_SPEED)
+        viewer.last_move = ""
+        pressed("d", "right")
+        turn = (live.desired_heading - forward + 180) % 360 - 180
+        assert turn == pytest.approx(-90.0, abs=2.0)  # within 2 degrees: the follow camera moves with the character
+        viewer.last_move = ""
+        pressed("Shift+W", "forward")
+        assert float(live.reference.desired_vel.norm()) == pytest.approx(RUN_SPEED)
+        page.get_by_role("button", name="stop").click()
+        deadline = time.monotonic() + 20
+        while viewer.last_move != "stop" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert float(live.reference.desired_vel.norm()) == 0.0

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import CHROMIUM, free_port
+from conftest import CHROMIUM, free_port, viewer_page
 
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
@@ -81,30 +81,19 @@ def test_the_page_draws_the_character_and_it_moves(run: Run):
     """`view`'s page in headless Chromium: screenshots a second apart show the character (pixels of its colour),
     and they differ where it is (it moves: the policy is stepped live). The synthetic walk repeats every second,
     so a third screenshot half a second later is compared with both: a pose a whole cycle on can look the same."""
-    playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright (the dev extra)")
     from supertrack.viz.view import Viewer
 
     viewer = Viewer(LiveCharacter(run), host="127.0.0.1", port=free_port())
-    viewer.start()
-    try:
-        with playwright.sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                        args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-            page = browser.new_page(viewport={"width": 640, "height": 480})
-            page.goto(f"http://127.0.0.1:{viewer.port}")
-            page.wait_for_selector("canvas", timeout=60_000)
-            deadline = time.monotonic() + 60
-            first = _character_pixels(page.screenshot())
-            while first.sum() < 200 and time.monotonic() < deadline:  # the scene arrives over the websocket
-                time.sleep(0.5)
-                first = _character_pixels(page.screenshot())
-            time.sleep(1.0)
-            second = _character_pixels(page.screenshot())
+    with viewer_page(viewer) as page:
+        deadline = time.monotonic() + 60
+        first = _character_pixels(page.screenshot())
+        while first.sum() < 200 and time.monotonic() < deadline:  # the scene arrives over the websocket
             time.sleep(0.5)
-            third = _character_pixels(page.screenshot())
-            browser.close()
-    finally:
-        viewer.stop()
+            first = _character_pixels(page.screenshot())
+        time.sleep(1.0)
+        second = _character_pixels(page.screenshot())
+        time.sleep(0.5)
+        third = _character_pixels(page.screenshot())
     assert first.sum() >= 200 and second.sum() >= 200, "the character is not drawn"
     moved = max((first ^ second).sum(), (first ^ third).sum(), (second ^ third).sum())
     assert moved >= 50, f"the character did not move: {moved} pixels changed"
