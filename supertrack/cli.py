@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import re
 import statistics
@@ -82,8 +83,9 @@ def _setup_threads(threads: int | None) -> int:
 
 
 def build_world(data: str | list[str], characters: int, threads: int, seed: int = 0,
-                character: str = "auto", units: str | None = None, max_frames: int = 512, compile: bool = False):
-    """Database, character, reference and gym for a data spec."""
+                character: str = "auto", units: str | None = None, max_frames: int = 512, compile: bool = False,
+                **gym_settings):
+    """Database, character, reference and gym for a data spec (``gym_settings``: more GymConfig fields)."""
     from supertrack.character.reference import build_reference
     from supertrack.character.registry import get_character
     from supertrack.mocap.database import load_database
@@ -94,21 +96,24 @@ def build_world(data: str | list[str], characters: int, threads: int, seed: int 
     char = get_character(character, db)
     ref = build_reference(db.clips, char, db.weights)
     gym = Gym(char, ref, GymConfig(characters=characters, threads=threads, seed=seed, max_frames=max_frames,
-                                   compile=compile))
+                                   compile=compile, **gym_settings))
     return db, char, ref, gym
 
 
 # -- bench -----------------------------------------------------------------------------------
 def cmd_bench_gym(args: argparse.Namespace) -> None:
     from supertrack.bench.gym import bench_gym
+    from supertrack.sim.step import GymConfig
 
     threads = args.threads or os.cpu_count() or 1
     _setup_threads(1)  # the gym's tensors are small: torch's own threads would only compete with MuJoCo's
+    world = _with_terrain(GymConfig(), args)
     _, char, _, gym = build_world(args.data, args.characters, threads, character=args.character,
-                                  compile=not args.no_compile)
-    print(f"bench gym: {char.name}, {args.characters} characters, {threads} threads, {args.seconds:.0f} s",
-          flush=True)
+                                  compile=not args.no_compile, terrain=world.terrain, boxes=world.boxes)
+    print(f"bench gym: {char.name}, {args.characters} characters, {threads} threads, {args.seconds:.0f} s"
+          + _terrain_tag(world).replace("_", ", "), flush=True)
     result = bench_gym(gym, args.seconds)
+    result.update(terrain=dataclasses.asdict(world.terrain), boxes=dataclasses.asdict(world.boxes))
     print(f"gym {result['samples_per_s']:,.0f} samples/s, raw MuJoCo {result['raw_physics_samples_per_s']:,.0f}"
           f" samples/s, ratio {result['ratio']:.3f}, zero-policy normalised episode length "
           f"{result['normalized_episode_length']}")
@@ -177,7 +182,8 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     if args.resume and (args.init_from or args.freeze):
         raise SupertrackError("--resume continues a run from its own checkpoint: --init-from and --freeze start one")
-    args.set = [f"gym.terrain.{key}={value}" for key, value in _terrain_changes(args).items()] + (args.set or [])
+    args.set = [f"gym.{part}.{key}={value}" for part, keys in _world_changes(args).items()
+                for key, value in keys.items()] + (args.set or [])
     out, cfg, char, ref = _prepare_run(args, load_yaml, new_run)
     print(f"train: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
           f"{cfg.gym.characters} characters; run folder {out}", flush=True)
@@ -186,33 +192,46 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 def _add_terrain_args(p: argparse.ArgumentParser, default: str) -> None:
+    """The ground's flags (``--terrain``, ...) and the thrown boxes' (``--boxes``, ...)."""
     p.add_argument("--terrain", choices=["flat", "rough"], default=None,
                    help=f"the ground: flat, or rough (a seeded heightfield, paper §4.2) (default {default})")
     p.add_argument("--terrain-amplitude", type=float, default=None, metavar="M",
                    help="rough ground's highest bump and deepest dip, m (default 0.05)")
     p.add_argument("--terrain-seed", type=int, default=None, help="rough ground's seed (default 0)")
+    p.add_argument("--boxes", type=float, default=None, metavar="KG",
+                   help="throw a box of this mass at each character every --box-every seconds (paper §5.1.7; "
+                        "0: none) (default: none, or a run's own)")
+    p.add_argument("--box-speed", type=float, default=None, metavar="M_S", help="the throws' speed (default 5 m/s)")
+    p.add_argument("--box-every", type=float, default=None, metavar="S", help="seconds between throws (default 1)")
+    p.add_argument("--box-size", type=float, default=None, metavar="M", help="the cubes' side (default 0.2 m)")
 
 
-def _terrain_changes(args: argparse.Namespace) -> dict:
-    """The terrain settings that ``--terrain``, ``--terrain-amplitude`` and ``--terrain-seed`` give."""
-    given = {"kind": args.terrain, "amplitude": args.terrain_amplitude, "seed": args.terrain_seed}
-    return {key: value for key, value in given.items() if value is not None}
+def _world_changes(args: argparse.Namespace) -> dict[str, dict]:
+    """The ``gym.terrain`` and ``gym.boxes`` settings that the terrain and box flags give."""
+    given = {"terrain": {"kind": args.terrain, "amplitude": args.terrain_amplitude, "seed": args.terrain_seed},
+             "boxes": {"mass": args.boxes, "speed": args.box_speed, "every_s": args.box_every,
+                       "size": args.box_size}}
+    return {part: {key: value for key, value in keys.items() if value is not None} for part, keys in given.items()}
 
 
 def _with_terrain(gym_cfg, args: argparse.Namespace):
-    """``gym_cfg`` on the ground the terrain flags ask for (its own where they ask for none)."""
-    terrain = dataclasses.replace(gym_cfg.terrain, **_terrain_changes(args))
+    """``gym_cfg`` on the ground and with the boxes the flags ask for (its own where they ask for none)."""
+    changes = _world_changes(args)
+    terrain = dataclasses.replace(gym_cfg.terrain, **changes["terrain"])
+    boxes = dataclasses.replace(gym_cfg.boxes, **changes["boxes"])
     try:
         terrain.validate()
+        boxes.validate()
     except ValueError as e:
         raise SupertrackError(str(e)) from None
-    return dataclasses.replace(gym_cfg, terrain=terrain)
+    return dataclasses.replace(gym_cfg, terrain=terrain, boxes=boxes)
 
 
 def _terrain_tag(gym_cfg) -> str:
-    """``""`` on flat ground, else e.g. ``"_rough5cm"`` (for file names)."""
-    t = gym_cfg.terrain
-    return "" if t.kind == "flat" else f"_{t.kind}{100 * t.amplitude:g}cm" + (f"s{t.seed}" if t.seed else "")
+    """``""`` on flat ground with no boxes, else e.g. ``"_rough5cm"``, ``"_boxes5kg"`` (for file names)."""
+    t, b = gym_cfg.terrain, gym_cfg.boxes
+    tag = "" if t.kind == "flat" else f"_{t.kind}{100 * t.amplitude:g}cm" + (f"s{t.seed}" if t.seed else "")
+    return tag + (f"_boxes{b.mass:g}kg" if b.mass > 0 else "")
 
 
 # -- eval -----------------------------------------------------------------------------------
@@ -241,12 +260,23 @@ def cmd_eval(args: argparse.Namespace) -> None:
     if note:
         print(f"note: {note}", flush=True)
     gym_cfg = _with_terrain(gym_cfg, args)
+    if args.no_drift_end:
+        gym_cfg = dataclasses.replace(gym_cfg, drift_m=math.inf, drift_rad=math.inf)
+    if args.run is not None:
+        run.on_terrain(gym_cfg.terrain)
     cfg = EvalConfig(args.episodes, args.max_seconds, args.seed)
     head = {"policy": name, "run": args.run, "clips": ref.names, **({"data_note": note} if note else {})}
     if gym_cfg.terrain.kind != "flat":
         head["terrain"] = dataclasses.asdict(gym_cfg.terrain)
         print(f"eval: on {gym_cfg.terrain.kind} ground, amplitude {gym_cfg.terrain.amplitude:g} m, wavelength "
               f"{gym_cfg.terrain.wavelength:g} m, seed {gym_cfg.terrain.seed}", flush=True)
+    if args.no_drift_end:
+        head["drift_end"] = False
+    if gym_cfg.boxes.mass > 0:
+        b = gym_cfg.boxes
+        head["boxes"] = dataclasses.asdict(b)
+        print(f"eval: a {b.mass:g} kg box ({b.size:g} m) thrown at each character every {b.every_s:g} s at "
+              f"{b.speed:g} m/s from {b.distance:g} m, at the chest, from a random direction", flush=True)
     if args.per_clip:
         print(f"eval: {name} policy on each of {len(ref.names)} clips alone, {args.episodes} episodes each, up to "
               f"{args.max_seconds:.0f} s", flush=True)
@@ -294,6 +324,7 @@ def cmd_render(args: argparse.Namespace) -> None:
     _setup_threads(1)
     run = open_run(args.run)
     run.config.gym = _with_terrain(run.config.gym, args)
+    run.on_terrain(run.config.gym.terrain)
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
     path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True))
     print(f"wrote {path}")
@@ -669,6 +700,33 @@ def cmd_bench_push(args: argparse.Namespace) -> None:
         _print_json(result)
 
 
+def cmd_bench_boxes(args: argparse.Namespace) -> None:
+    from supertrack.bench.boxes import MASSES_KG, bench_boxes
+    from supertrack.eval.plots import plot_boxes
+    from supertrack.eval.run import open_run
+
+    try:
+        masses = MASSES_KG if args.masses is None else tuple(float(m) for m in args.masses.split(",") if m.strip())
+    except ValueError:
+        raise SupertrackError(f"--masses {args.masses!r}: kilograms, comma-separated (e.g. 0,2,5)") from None
+    if not masses or min(masses) < 0 or list(masses) != sorted(masses):
+        raise SupertrackError(f"--masses {args.masses!r}: one or more masses of 0 kg or more, lightest first")
+    _setup_threads(1)
+    runs = [open_run(r) for r in args.runs]
+    print(f"bench boxes: {len(runs)} run(s), {args.episodes} characters a mass, {args.max_seconds:g} s each; a box "
+          "thrown at each character once a second at 5 m/s", flush=True)
+    result = bench_boxes(runs, masses, args.episodes, args.max_seconds, progress=lambda m: print(m, flush=True))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result["png"] = str(plot_boxes(result, out / "boxes.png"))
+    (out / "boxes.json").write_text(json.dumps(result, indent=1))
+    for r in result["runs"]:
+        print(f"{r['run']}: the heaviest box kept at half its unhit episode length: {r['heaviest_at_half_kg']} kg")
+    print(f"wrote {out / 'boxes.json'} and {result['png']}")
+    if args.json:
+        _print_json(result)
+
+
 def cmd_experiment(args: argparse.Namespace) -> None:
     from supertrack.bench.experiment import run_experiment
 
@@ -759,6 +817,7 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     bg.add_argument("--no-compile", action="store_true", help="eager PyTorch for the per-step maths")
     bg.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    _add_terrain_args(bg, "flat")
     bg.set_defaults(fn=cmd_bench_gym)
 
     tr = sub.add_parser("train", help="train a SuperTrack world model and policy")
@@ -800,6 +859,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evaluate this checkpoint of the run instead of its last: best (RUN/best.pt, kept when "
                          "the training curve peaked), a file in RUN/snapshots/, or a path")
     _add_terrain_args(ev, "the run's own")
+    ev.add_argument("--no-drift-end", action="store_true",
+                    help="on rough ground, end episodes by falls only, not also when the root has drifted 1 m or "
+                         "turned 90 degrees from the reference's (paper §4.2)")
     ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ev.set_defaults(fn=cmd_eval)
 
@@ -858,6 +920,18 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--checkpoint", default=None, help="networks to load (default: the run's last checkpoint)")
     bp.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bp.set_defaults(fn=cmd_bench_push)
+
+    bb = bench.add_parser("boxes", help="normalised episode length against the mass of boxes thrown at the character "
+                                        "(paper Fig. 13)")
+    bb.add_argument("runs", nargs="+", help="run folders (SuperTrack's or PPO's), one line each in boxes.png")
+    bb.add_argument("--masses", default=None, help="box masses in kg, comma-separated, lightest first (default "
+                                                  "0,1,2,5,10,20)")
+    bb.add_argument("--episodes", type=int, default=32, help="characters per mass (default 32)")
+    bb.add_argument("--max-seconds", type=float, default=10.0, help="length of each episode (default 10)")
+    bb.add_argument("--out", default="runs/bench_boxes", help="folder for boxes.json and boxes.png "
+                                                             "(default runs/bench_boxes)")
+    bb.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bb.set_defaults(fn=cmd_bench_boxes)
 
     demo = sub.add_parser("demo", help="the main job on the default dataset: train briefly, then evaluate")
     demo.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")

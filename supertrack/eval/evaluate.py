@@ -69,7 +69,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
             shard.control(policy)
             sim = shard.advance()
             age += alive.long()
-            fallen = has_failed(sim.pos, kin_next.pos, head, age, gym_cfg)
+            fallen = has_failed(sim, kin_next, head, age, gym_cfg)
             ok = alive & ~fallen
             _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
             alive &= ~fallen

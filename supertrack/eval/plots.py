@@ -34,6 +34,27 @@ def plot_survival(curves: dict[str, dict], path: str | Path) -> Path:
     return Path(path)
 
 
+def plot_boxes(result: dict, path: str | Path) -> Path:
+    """Normalised episode length against the thrown boxes' mass, one line a run (the paper's Fig. 13)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in result["runs"]:
+        rows = r["masses"]
+        ax.errorbar([x["mass_kg"] for x in rows], [x["normalized_episode_length"] for x in rows],
+                    yerr=[x["normalized_episode_length_ci95"] for x in rows], marker="o", capsize=3,
+                    label=f"{r['algorithm']}: {Path(r['run']).name} (iteration {r['iteration']})")
+    b = result["box"]
+    ax.set_xlabel(f"box mass (kg): {b['size_m']:g} m cubes at {b['speed_m_s']:g} m/s every {b['every_s']:g} s")
+    ax.set_ylabel("normalised episode length")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"thrown boxes, {result['episodes']} episodes of {result['max_seconds']:g} s each")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def read_metrics(path: str | Path) -> list[dict]:
     rows = []
     for line in Path(path).read_text().splitlines():

@@ -17,6 +17,7 @@ from supertrack.learn import checkpoint
 from supertrack.learn.config import TrainConfig, from_dict
 from supertrack.learn.trainer import Models, build_models, empty_stats
 from supertrack.mocap.database import load_database
+from supertrack.sim.terrain import Ground, TerrainConfig
 
 
 @dataclass
@@ -34,6 +35,13 @@ class Run:
     algorithm: str = "supertrack"
     data_note: str | None = None  # set when the reference is of data the run was not trained on
     tags: list[set[str]] | None = None  # each clip's tags (the database's), in the reference's order
+
+    def on_terrain(self, terrain: TerrainConfig) -> None:
+        """Let networks that see the ground (trained on rough ground, §4.2) see ``terrain``, the ground they
+        are now run on (flat: height 0 everywhere); networks trained on flat ground stay as they are."""
+        for net in (self.models.policy, self.models.world_model):
+            if net is not None and getattr(net, "ground", None) is not None:
+                net.ground = Ground.of(terrain) or Ground.level()
 
     def world_model(self):
         """The trained world model; a clear error for a PPO run."""

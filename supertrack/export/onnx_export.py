@@ -176,6 +176,10 @@ def export_run(run, out: str | Path, precision: str = "fp32", check_frames: int 
     if gym.targets != "offset":
         raise SupertrackError(f"{run.path}: export takes policies of offset targets; this run's are "
                               f"gym.targets={gym.targets} (the paper's comparison setting, §6)")
+    if gym.terrain.kind != "flat":
+        raise SupertrackError(f"{run.path}: export takes policies of flat ground; this run's sees the heights of "
+                              f"{gym.terrain.kind} ground and the roots' drift (§4.2), which the ONNX graph has no "
+                              "inputs for yet")
     out.parent.mkdir(parents=True, exist_ok=True)
     policy = run.models.policy.cpu().eval()
     write_policy(policy, char, out, precision, gym.target_velocity)

@@ -54,7 +54,8 @@ class PolicyConfig:
 class LossScale:
     """A multiplier of each loss term's calibrated weight (1: as calibrated), e.g. ``--set
     loss_scale.lvel=5`` (the paper's Fig. 9 run): the world model's ``pos vel rot ang`` and the
-    policy's ``lpos lvel lrot lang hei up`` and regularisers ``lreg sreg``."""
+    policy's ``lpos lvel lrot lang hei up``, drift ``rpos rrot`` (rough ground only) and regularisers
+    ``lreg sreg``."""
 
     pos: float = 1.0
     vel: float = 1.0
@@ -66,6 +67,8 @@ class LossScale:
     lang: float = 1.0
     hei: float = 1.0
     up: float = 1.0
+    rpos: float = 1.0
+    rrot: float = 1.0
     lreg: float = 1.0
     sreg: float = 1.0
 

@@ -13,6 +13,7 @@ from torch import Tensor, nn
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
 from supertrack.math.quat import quat_conj, quat_mul, quat_rotate_inv, two_axis
+from supertrack.sim.terrain import Ground
 from supertrack.state import BodyState
 
 UP = (0.0, 0.0, 1.0)
@@ -42,8 +43,9 @@ class LocalFeatures:
         return torch.cat([p.reshape(*lead, -1) for p in parts] + [self.up_l], dim=-1)
 
 
-def local(x: BodyState) -> LocalFeatures:
-    """``Local(X)`` of body states ``[..., B]`` (eq. 1-7)."""
+def local(x: BodyState, ground: Ground | None = None) -> LocalFeatures:
+    """``Local(X)`` of body states ``[..., B]`` (eq. 1-7); on rough ``ground``, each body's height is
+    above the ground under it (paper §4.2), not world z."""
     root_pos = x.pos[..., :1, :]  # [..., 1, 3]
     root_rot = x.rot[..., :1, :].expand_as(x.rot)  # [..., B, 4]
     up = torch.tensor(UP, dtype=x.pos.dtype, device=x.pos.device).expand_as(x.pos[..., 0, :])
@@ -52,9 +54,25 @@ def local(x: BodyState) -> LocalFeatures:
         vel_l=quat_rotate_inv(root_rot, x.vel),
         rot_l=two_axis(quat_mul(quat_conj(root_rot), x.rot)),
         ang_l=quat_rotate_inv(root_rot, x.ang),
-        height=x.pos[..., 2],
+        height=x.pos[..., 2] if ground is None else x.pos[..., 2] - ground(x.pos[..., :2]),
         up_l=quat_rotate_inv(x.rot[..., 0, :], up),
     )
+
+
+DRIFT_FEATURES = 9  # root_drift's width
+DRIFT_SCALE = 0.25  # m and two-axis units: the drift features' fixed normalisation (the data has none: K is K)
+
+
+def root_drift(sim: BodyState, kin: BodyState) -> Tensor:
+    """Where the reference's root is from the simulated one's, in the simulated root's frame (paper §4.2:
+    the world-space root position and rotation difference): ``[..., 9]``, the position ``[3]`` and the
+    two-axis rotation ``conj(s) (x) k`` less the identity's ``[6]``, each over :data:`DRIFT_SCALE`
+    (zero when the two roots coincide)."""
+    s_rot = sim.rot[..., 0, :]
+    pos = quat_rotate_inv(s_rot, kin.pos[..., 0, :] - sim.pos[..., 0, :])
+    rot = two_axis(quat_mul(quat_conj(s_rot), kin.rot[..., 0, :]))
+    eye = two_axis(torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=rot.dtype, device=rot.device))
+    return torch.cat((pos, rot - eye), dim=-1) / DRIFT_SCALE
 
 
 def target_features(target_rot: Tensor, target_vel: Tensor) -> Tensor:

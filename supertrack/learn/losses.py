@@ -20,10 +20,12 @@ from supertrack.learn.buffer import Window
 from supertrack.learn.features import local
 from supertrack.learn.networks import Policy, WorldModel, integrate
 from supertrack.math.quat import quat_diff_rotvec
+from supertrack.sim.terrain import Ground
 from supertrack.state import BodyState
 
 WORLD_TERMS = ("pos", "vel", "rot", "ang")
 POLICY_TERMS = ("lpos", "lvel", "lrot", "lang", "hei", "up")
+DRIFT_TERMS = ("rpos", "rrot")  # on rough ground only (paper §4.2)
 REG_TERMS = ("lreg", "sreg")
 
 
@@ -65,7 +67,7 @@ def regulariser_reference(sigma: float) -> dict[str, Tensor]:
     return {"lreg": torch.tensor(3 * sigma**2), "sreg": torch.tensor(3 * sigma * math.sqrt(2 / math.pi))}
 
 
-def policy_reference_terms(win: Window, dt: float, sigma: float) -> dict[str, Tensor]:
+def policy_reference_terms(win: Window, dt: float, sigma: float, ground: Ground | None = None) -> dict[str, Tensor]:
     """The policy's terms for constant-velocity extrapolation of each window's first simulated state
     against the reference, and the regularisers at offsets of the noise's size.
 
@@ -75,13 +77,15 @@ def policy_reference_terms(win: Window, dt: float, sigma: float) -> dict[str, Te
     """
     with torch.no_grad():
         _, pred = world_model_loss(None, win, dt, constant_velocity_frame)
-        return {**tracking_terms(pred, win.kin[:, 1:]), **regulariser_reference(sigma)}
+        return {**tracking_terms(pred, win.kin[:, 1:], ground), **regulariser_reference(sigma)}
 
 
-def tracking_terms(pred: BodyState, kin: BodyState) -> dict[str, Tensor]:
-    """The six local terms of Algorithm 2: ``Local(P)`` against ``Local(K)``, ``[N, W, B]`` each."""
-    p, k = local(pred), local(kin)
-    return {
+def tracking_terms(pred: BodyState, kin: BodyState, ground: Ground | None = None) -> dict[str, Tensor]:
+    """The six local terms of Algorithm 2: ``Local(P)`` against ``Local(K)``, ``[N, W, B]`` each. On rough
+    ``ground`` the heights are above it, and the two drift terms of §4.2 join them: ``rpos``, the world
+    distance (L1) between the roots, and ``rrot``, the rotation between them (a rotation vector's L1)."""
+    p, k = local(pred, ground), local(kin, ground)
+    terms = {
         "lpos": (p.pos_l - k.pos_l).abs().mean(),
         "lvel": (p.vel_l - k.vel_l).abs().mean(),
         "lrot": (p.rot_l - k.rot_l).abs().mean(),
@@ -89,6 +93,10 @@ def tracking_terms(pred: BodyState, kin: BodyState) -> dict[str, Tensor]:
         "hei": (p.height - k.height).abs().mean(),
         "up": (p.up_l - k.up_l).abs().mean(),
     }
+    if ground is not None:
+        terms["rpos"] = (pred.pos[..., 0, :] - kin.pos[..., 0, :]).abs().mean()
+        terms["rrot"] = quat_diff_rotvec(pred.rot[..., 0, :], kin.rot[..., 0, :]).abs().mean()
+    return terms
 
 
 def policy_frame(policy: Policy, model: WorldModel, x: BodyState, k_next: BodyState, k_rot: Tensor,
@@ -177,7 +185,7 @@ def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma
     pred = BodyState.stack(preds, dim=1)
     o = torch.stack(offsets, dim=1)
     terms = {
-        **track(pred, kin[:, 1:]),
+        **track(pred, kin[:, 1:], policy.ground),
         "lreg": (o * o).sum(-1).mean(),
         "sreg": o.abs().sum(-1).mean(),
     }

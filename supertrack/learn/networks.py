@@ -7,9 +7,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from supertrack.learn.features import FeatureStats, Normalizer, local, target_features
+from supertrack.learn.features import DRIFT_FEATURES, FeatureStats, Normalizer, local, root_drift, target_features
 from supertrack.math.quat import quat_exp, quat_mul, quat_normalize, quat_rotate
 from supertrack.math.targets import ALPHA, mask_hinges, masked_pd_targets, pd_targets
+from supertrack.sim.terrain import Ground
 from supertrack.state import BodyState
 
 
@@ -61,7 +62,8 @@ class WorldModel(nn.Module):
     paper's §6 comparison) in the root frame from ``[Local(P), T]``."""
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, stats: FeatureStats,
-                 predicts: str = "acceleration"):
+                 predicts: str = "acceleration", ground: Ground | None = None):
+        """``ground``: rough ground, whose heights under the bodies ``Local(P)`` then gives (§4.2)."""
         super().__init__()
         if predicts not in PREDICTS:
             raise ValueError(f"predicts={predicts!r}: one of {list(PREDICTS)}")
@@ -73,12 +75,13 @@ class WorldModel(nn.Module):
             self.accel_norm = stats.accel
         else:
             self.vel_norm = stats.vel
+        self.ground = ground
         self.net = mlp(16 * bodies + 3 + 9 * joints, 6 * bodies, cfg)
 
     def forward(self, x: BodyState, target_rot: Tensor, target_vel: Tensor) -> tuple[Tensor, Tensor]:
         """World-frame accelerations ``(acc, ang_acc)`` (velocity model: next velocities ``(vel, ang)``),
         each ``[..., B, 3]``."""
-        inp = torch.cat((self.state_norm(local(x).flat()),
+        inp = torch.cat((self.state_norm(local(x, self.ground).flat()),
                          self.target_norm(target_features(target_rot, target_vel))), dim=-1)
         norm = self.accel_norm if self.predicts == "acceleration" else self.vel_norm
         out = norm.inverse(self.net(inp))  # [..., 6 B], root frame
@@ -96,14 +99,16 @@ class WorldModel(nn.Module):
 
 
 class Policy(nn.Module):
-    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]``; hinge offsets on their axis."""
+    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]`` (on rough ground also the roots'
+    drift, :func:`~supertrack.learn.features.root_drift`); hinge offsets on their axis."""
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
                  hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0,
-                 absolute: bool = False):
+                 absolute: bool = False, ground: Ground | None = None):
         """``init_scale`` multiplies the last layer's initial weights (and, unless it is 1, zeroes its bias),
         so that a small value starts the policy near plain PD (zero offsets). ``absolute``: the outputs
-        are the targets themselves, not offsets from the mocap (``gym.targets=absolute``)."""
+        are the targets themselves, not offsets from the mocap (``gym.targets=absolute``). ``ground``:
+        rough ground (§4.2): heights above it, and the drift of the simulated root from the reference's."""
         super().__init__()
         self.joints = joints
         self.alpha = alpha
@@ -111,15 +116,21 @@ class Policy(nn.Module):
         self.state_norm = state_norm
         self.register_buffer("hinge_axes", hinge_axes.clone().float())
         self.register_buffer("hinge_mask", hinge_mask.clone())
-        self.net = mlp(2 * (16 * bodies + 3), 3 * joints, cfg)
+        self.ground = ground
+        self.net = mlp(2 * (16 * bodies + 3) + (DRIFT_FEATURES if ground is not None else 0), 3 * joints, cfg)
         if init_scale != 1.0:
             with torch.no_grad():
                 self.net[-1].weight.mul_(init_scale)
                 self.net[-1].bias.zero_()
 
     def features(self, sim: BodyState, kin_next: BodyState) -> Tensor:
-        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)``."""
-        return torch.cat((self.state_norm(local(sim).flat()), self.state_norm(local(kin_next).flat())), dim=-1)
+        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)`` (on
+        rough ground, then ``root_drift(S, K_next)`` ``[..., 9]``)."""
+        g = self.ground
+        parts = [self.state_norm(local(sim, g).flat()), self.state_norm(local(kin_next, g).flat())]
+        if g is not None:
+            parts.append(root_drift(sim, kin_next))
+        return torch.cat(parts, dim=-1)
 
     def forward(self, sim: BodyState, kin_next: BodyState) -> Tensor:
         inp = self.features(sim, kin_next)

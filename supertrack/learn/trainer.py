@@ -26,6 +26,7 @@ from supertrack.learn.collector import Collector
 from supertrack.learn.config import TrainConfig, save_yaml, to_dict
 from supertrack.learn.features import FeatureStats, Normalizer, fit_stats
 from supertrack.learn.losses import (
+    DRIFT_TERMS,
     POLICY_TERMS,
     LossWeights,
     RolloutOptions,
@@ -44,6 +45,7 @@ from supertrack.learn.networks import PREDICTS, Policy, WorldModel
 from supertrack.learn.optim import OPTIMIZERS, make_optimizer, step_factor
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
+from supertrack.sim.terrain import Ground
 
 LOSS_WEIGHTS = ("reference", "first_batch")
 BEST_MIN_EPISODES = 64  # gym episodes the training curve needs before best.pt is kept
@@ -59,9 +61,10 @@ class Models:
 
 def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) -> Models:
     b, j = character.num_bodies, character.num_joints
-    wm = WorldModel(b, j, cfg.world_model.net, stats, cfg.world_model.predicts)
+    ground = Ground.of(cfg.gym.terrain)  # rough ground: both networks see heights above it (§4.2)
+    wm = WorldModel(b, j, cfg.world_model.net, stats, cfg.world_model.predicts, ground)
     pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha,
-                 init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute")
+                 init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute", ground=ground)
     return Models(wm, pol)
 
 
@@ -317,7 +320,7 @@ class Trainer:
         win = self.buffer.sample(c.batch, c.window).to(self.device)
         calibrating = not self.pol_weights.calibrated  # the references are computed once, not every step
         if calibrating and self.cfg.loss_weights == "reference":
-            self._calibrate(self.pol_weights, policy_reference_terms(win, self.dt, c.sigma),
+            self._calibrate(self.pol_weights, policy_reference_terms(win, self.dt, c.sigma, self.models.policy.ground),
                             {"dead": c.survival_weight})
         factor = self.policy_lr_factor()
         self.pol_opt.set_lr(c.lr * factor)
@@ -330,7 +333,7 @@ class Trainer:
                                     lambda kin: joint_targets(self.character, kin), self.pol_frame, options,
                                     self.pol_track)
             if calibrating and self.cfg.loss_weights == "first_batch":
-                first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS}
+                first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS + DRIFT_TERMS}
                 self._calibrate(self.pol_weights, {**first, **regulariser_reference(c.sigma)},
                                 {"dead": c.survival_weight})
             norm = self._apply(self.pol_opt, self.models.policy.net.parameters(), self.pol_weights, terms,

@@ -46,8 +46,7 @@ class Gym:
             j = character.num_joints
             for shard in self.shards:
                 n = len(shard.models)
-                shard.maths.advance(*shard.coordinates(), shard.clip, shard.t, shard.kin_next.pos[:, 0, 2],
-                                    shard.slots.length)
+                shard.maths.advance(*shard.coordinates(), shard.clip, shard.t, shard.kin_next, shard.slots.length)
                 shard.maths.targets(torch.zeros(n, j, 3), shard._next, shard.sim, shard._kin_now)
             # The compiler leaves a great many long-lived objects behind; frozen, Python's full garbage
             # collections (every few seconds of stepping) no longer walk them.

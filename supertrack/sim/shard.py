@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ from torch import Tensor
 from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
+from supertrack.sim.boxes import throw, with_boxes
 from supertrack.sim.step import START_POOL, Ends, GymConfig, Placement, Policy, StepMaths, Targets, zero_policy
 from supertrack.sim.terrain import with_terrain
 from supertrack.state import BodyState, FrameLayout
@@ -138,25 +140,35 @@ class GymShard:
         self.ref = reference
         self.cfg = config
         n = characters
-        base = mujoco.MjModel.from_xml_string(with_terrain(character.mjcf, config.terrain))
+        mjcf = with_terrain(character.mjcf, config.terrain)
+        self.plain = mujoco.MjModel.from_xml_string(mjcf)  # the character alone (no boxes): its lifts
+        boxes = config.boxes.mass > 0
+        base = mujoco.MjModel.from_xml_string(with_boxes(mjcf, config.boxes)) if boxes else self.plain
         if abs(base.opt.timestep * self.cfg.substeps * reference.fps - 1.0) > 1e-6:
             raise ValueError("physics step x substeps must equal the reference frame time")
         self.model = base
+        self.kin = kinematics or Kinematics(character)
+        self.layout = self.kin.layout
+        # The character's coordinates come first in qpos and qvel, any boxes' after them.
+        nq, nv = self.layout.nq, self.layout.nv
+        self._qvel_at = 1 + base.nq  # where qvel starts in a state row (after the time and all of qpos)
         self.models = [copy.copy(base) for _ in range(n)]
-        self._springs = [m.qpos_spring[7:] for m in self.models]  # views into each model's memory
+        self._springs = [m.qpos_spring[7:nq] for m in self.models]  # views into each model's memory
         self.data = mujoco.MjData(base)
         self._ground = base.geom_bodyid == 0  # [ngeom] the world's geoms: the floor or the terrain's copies
-        self.kin = kinematics or Kinematics(character)
-        self.lift = reference_lift(base, self.kin, reference) if lift is None else lift
+        self.lift = reference_lift(self.plain, self.kin, reference) if lift is None else lift
         self.maths = maths or StepMaths(self.kin, reference, self.lift, config)
-        self.layout = self.kin.layout
         self.nstate = mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         self.ncontrol = base.nv
         self.state = np.zeros((n, self.nstate))
+        self.state[:, 1 : 1 + base.nq] = base.qpos0  # boxes parked where the model puts them
+        self._box_clock = 0  # control steps so far: a box is thrown every boxes.every_s seconds of it
+        self._box_every = max(1, int(round(config.boxes.every_s * reference.fps))) if boxes else 0
+        self._box_gen = torch.Generator().manual_seed(seed + 7919)  # throw directions: starts stay as without
         self._out = np.zeros((n, self.cfg.substeps, self.nstate))
         self._sensor = np.zeros((n, self.cfg.substeps, 0))
         self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
-        self._kd_dof = np.asarray(base.dof_damping, dtype=np.float64).copy()  # kd per dof
+        self._kd_dof = np.asarray(base.dof_damping[:nv], dtype=np.float64).copy()  # kd per character dof
         self.gen = torch.Generator().manual_seed(seed)
         self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2 + ((),), 0  # see _take_starts
         self.clip = torch.zeros(n, dtype=torch.long)
@@ -208,7 +220,7 @@ class GymShard:
         ids = idx.numpy()
         self.state[ids, 0] = 0.0
         self.state[ids, 1 : 1 + self.layout.nq] = placed.qpos.numpy()
-        self.state[ids, 1 + self.layout.nq : 1 + self.layout.nq + self.layout.nv] = placed.qvel.numpy()
+        self.state[ids, self._qvel_at : self._qvel_at + self.layout.nv] = placed.qvel.numpy()
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
@@ -245,7 +257,7 @@ class GymShard:
     def place_pose(self, idx: Tensor, here: KinematicFrame, nxt: KinematicFrame) -> None:
         """Put characters ``idx`` in given reference poses ``here`` (``K [n, B]``, a live controller's,
         say; ``nxt`` one frame on), lifted clear of the floor; their clip clocks start again at 0."""
-        lift = pose_lift(self.models[0], self.kin, here)
+        lift = pose_lift(self.plain, self.kin, here)
         self._put(idx, self.clip[idx].clone(), torch.zeros_like(idx), self.maths.place_pose(here, nxt, lift))
 
     def track(self, now: KinematicFrame, nxt: KinematicFrame) -> None:
@@ -258,8 +270,12 @@ class GymShard:
 
     def coordinates(self) -> tuple[Tensor, Tensor]:
         """Views of every character's ``qpos [N, nq]`` and ``qvel [N, nv]`` in the state array."""
-        nq, nv = self.layout.nq, self.layout.nv
-        return torch.from_numpy(self.state[:, 1 : 1 + nq]), torch.from_numpy(self.state[:, 1 + nq : 1 + nq + nv])
+        nq, nv, at = self.layout.nq, self.layout.nv, self._qvel_at
+        return torch.from_numpy(self.state[:, 1 : 1 + nq]), torch.from_numpy(self.state[:, at : at + nv])
+
+    def qpos(self, i: int) -> np.ndarray:
+        """A copy of character ``i``'s whole ``qpos``: its own coordinates, then its boxes' (if any)."""
+        return self.state[i, 1 : self._qvel_at].copy()
 
     @property
     def kin_next(self) -> BodyState:
@@ -296,13 +312,34 @@ class GymShard:
 
     def advance(self) -> BodyState:
         """Step the physics through one control step and read the new state ``S [N, B]`` (and the
-        reference one frame on, for the next control step)."""
+        reference one frame on, for the next control step). With boxes, throws first when one is due."""
+        if self._box_every:
+            self._throw_boxes()
         self.physics()
         self.t += 1
-        head_z = self._next.kin.pos[:, self.character.head, 2]  # the reference this step tracked
-        out = self.maths.advance(*self.coordinates(), self.clip, self.t, head_z, self.slots.length)
+        tracked = self._next.kin  # the reference this step tracked
+        out = self.maths.advance(*self.coordinates(), self.clip, self.t, tracked, self.slots.length)
         self.sim, self._next, self._ends = out.sim, out.next, out.ends
         return self.sim
+
+    def _throw_boxes(self) -> None:
+        """Every ``boxes.every_s`` seconds of the shard's clock, throw the next of each character's boxes
+        (:func:`~supertrack.sim.boxes.throw`) from a random horizontal direction at its chest (halfway
+        between root and head), aimed where the chest will be on arrival at its current root velocity."""
+        self._box_clock += 1
+        if self._box_clock % self._box_every:
+            return
+        cfg, sim, n = self.cfg.boxes, self.sim, len(self.models)
+        k = (self._box_clock // self._box_every - 1) % cfg.count  # which box: the oldest
+        chest = 0.5 * (sim.pos[:, 0] + sim.pos[:, self.character.head]).double()  # [N, 3]
+        aim = chest + cfg.flight_s * sim.vel[:, 0].double()
+        angle = (torch.rand(n, generator=self._box_gen, dtype=torch.float64) * 2 - 1) * math.pi
+        start, vel = throw(aim, angle, cfg)
+        q, v = 1 + self.layout.nq + 7 * k, self._qvel_at + self.layout.nv + 6 * k  # box k's free joint
+        self.state[:, q : q + 3] = start.numpy()
+        self.state[:, q + 3 : q + 7] = (1.0, 0.0, 0.0, 0.0)
+        self.state[:, v : v + 3] = vel.numpy()
+        self.state[:, v + 3 : v + 6] = 0.0
 
     def apply_targets(self, target_rot: Tensor, target_vel: Tensor) -> None:
         """Set given PD targets: ``target_rot [N, J, 4]`` (each joint in its parent body's frame),
@@ -320,7 +357,7 @@ class GymShard:
         """``springs [N, nq - 7]`` into each model's ``qpos_spring``; ``kd * dof_vel`` as forces."""
         for view, row in zip(self._springs, springs.numpy(), strict=True):
             view[:] = row
-        self._control[:, :, 6:] = (dof_vel.numpy() * self._kd_dof[6:])[:, None, :]
+        self._control[:, :, 6 : self.layout.nv] = (dof_vel.numpy() * self._kd_dof[6:])[:, None, :]
 
     @contextlib.contextmanager
     def exclusive(self):

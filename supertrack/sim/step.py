@@ -9,14 +9,15 @@ Per control step (METHOD.md §4):
    frame's record row (S_t, K_t, T_t);
 2. MuJoCo steps the physics (``substeps`` at 240 Hz);
 3. :meth:`StepMaths.advance`: the new state S_{t+1} from ``qpos``/``qvel``, the reference at
-   ``t + 1`` for the next step, and the episode ends (:func:`has_fallen`, :func:`has_diverged`, the
-   clip's end, the length cap);
+   ``t + 1`` for the next step, and the episode ends (:func:`has_fallen`, on rough ground
+   :func:`has_drifted`, :func:`has_diverged`, the clip's end, the length cap);
 4. :meth:`StepMaths.place`: for the characters that restart, a reference pose lifted clear of the
    floor, as MuJoCo state and as body states.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -26,7 +27,9 @@ from torch import Tensor
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
 from supertrack.errors import SupertrackError
+from supertrack.math.quat import quat_angle
 from supertrack.math.targets import ALPHA, TARGETS, masked_pd_targets
+from supertrack.sim.boxes import BoxConfig
 from supertrack.sim.terrain import TerrainConfig, height_at, make_heights
 from supertrack.state import BodyState, FrameLayout
 
@@ -52,12 +55,15 @@ class GymConfig:
     max_frames: int = 512  # an episode ends at this length (0: no cap, as in evaluation)
     min_frames: int = 48  # falls are not checked before this many frames
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
+    drift_m: float = 1.0  # on rough ground, the root this far from the reference's (m) is a fall too (§4.2)
+    drift_rad: float = math.pi / 2  # or turned this far from it
     alpha: float = ALPHA  # rad, offset scale
     targets: str = "offset"  # the policy's output: "offset" from the mocap's rotation, or "absolute" (§6)
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
     compile: bool = False  # torch.compile the step's maths (StepMaths: faster steps, ~1 min to start)
     seed: int = 0
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
+    boxes: BoxConfig = field(default_factory=BoxConfig)  # boxes thrown at each character (none by default; §5.1.7)
 
 
 def check_gym(cfg: GymConfig) -> None:
@@ -66,6 +72,7 @@ def check_gym(cfg: GymConfig) -> None:
         raise SupertrackError(f"gym.targets={cfg.targets!r}: one of {list(TARGETS)}")
     try:
         cfg.terrain.validate()
+        cfg.boxes.validate()
     except ValueError as e:
         raise SupertrackError(f"gym.{e}") from None
 
@@ -77,15 +84,28 @@ def has_fallen(sim_pos: Tensor, ref_head_z: Tensor, head: int, length: Tensor, c
     return ((sim_pos[:, head, 2] - ref_head_z).abs() > cfg.fall_height) & (length >= cfg.min_frames)
 
 
+def has_drifted(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -> Tensor:
+    """On rough ground (paper §4.2), the simulated root more than ``cfg.drift_m`` from the tracked
+    reference's, or turned more than ``cfg.drift_rad`` from it, once the episode is ``cfg.min_frames``
+    long (there the reference's ground is no longer the character's); never on flat ground.
+    ``sim``, ``ref``: ``[N, B]`` -> ``[N]``."""
+    if cfg.terrain.kind == "flat":
+        return torch.zeros(sim.pos.shape[0], dtype=torch.bool, device=sim.pos.device)
+    far = (sim.pos[:, 0] - ref.pos[:, 0]).norm(dim=-1) > cfg.drift_m
+    turned = quat_angle(sim.rot[:, 0], ref.rot[:, 0]) > cfg.drift_rad
+    return (far | turned) & (length >= cfg.min_frames)
+
+
 def has_diverged(sim_pos: Tensor) -> Tensor:
     """Characters whose simulated state holds a non-finite number. ``[N, B, 3] -> [N]``."""
     return ~torch.isfinite(sim_pos).all(-1).all(-1)
 
 
-def has_failed(sim_pos: Tensor, kin_next_pos: Tensor, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
-    """The evaluation's end of an episode: fallen (against the reference it tracked, ``kin_next_pos
-    [N, B, 3]``) or diverged. ``-> [N]``."""
-    return has_fallen(sim_pos, kin_next_pos[:, head, 2], head, length, cfg) | has_diverged(sim_pos)
+def has_failed(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
+    """The evaluation's end of an episode, as the gym's: fallen (against the reference it tracked,
+    ``kin_next [N, B]``), drifted (rough ground) or diverged. ``-> [N]``."""
+    return (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg)
+            | has_drifted(sim, kin_next, length, cfg) | has_diverged(sim.pos))
 
 
 @dataclass
@@ -188,14 +208,16 @@ class StepMaths:
     def _read(self, qpos: Tensor, qvel: Tensor) -> BodyState:
         return self.kin.body_states(qpos, qvel).map(lambda t: t.float())
 
-    def _advance(self, qpos: Tensor, qvel: Tensor, clip: Tensor, t: Tensor, head_z: Tensor,
+    def _advance(self, qpos: Tensor, qvel: Tensor, clip: Tensor, t: Tensor, tracked: BodyState,
                  length: Tensor) -> Advanced:
-        """``advance(qpos, qvel, clip [N], t [N], head_z [N], length [N]) -> Advanced``: the state
-        after physics at reference time ``t``, given the tracked reference's head height and the
-        episodes' lengths."""
+        """``advance(qpos, qvel, clip [N], t [N], tracked [N, B], length [N]) -> Advanced``: the state
+        after physics at reference time ``t``, given the reference the step tracked and the episodes'
+        lengths."""
         cfg, ref = self.cfg, self.ref
         sim = self._read(qpos, qvel)
-        fallen = has_fallen(sim.pos, head_z, self.kin.character.head, length, cfg)
+        head = self.kin.character.head
+        fallen = has_fallen(sim.pos, tracked.pos[:, head, 2], head, length, cfg) | has_drifted(sim, tracked, length,
+                                                                                               cfg)
         clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
         capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fallen)
         failed = fallen | has_diverged(sim.pos)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 KINDS = ("flat", "rough")
 
@@ -130,7 +130,7 @@ def height_at(heights: Tensor, cell: float, xy: Tensor) -> Tensor:
     heightfield ``heights`` ``[S, S]`` centred on the origin and repeated every ``(S - 1) * cell``
     metres (see the module docstring): MuJoCo's triangles."""
     rows, cols = heights.shape
-    g = (xy + torch.tensor([(cols - 1) * cell / 2, (rows - 1) * cell / 2], dtype=xy.dtype)) / cell
+    g = (xy + torch.tensor([(cols - 1) * cell / 2, (rows - 1) * cell / 2], dtype=xy.dtype, device=xy.device)) / cell
     gx, gy = torch.remainder(g[..., 0], cols - 1), torch.remainder(g[..., 1], rows - 1)
     c0 = gx.floor().clamp(max=cols - 2).long()
     r0 = gy.floor().clamp(max=rows - 2).long()
@@ -140,3 +140,26 @@ def height_at(heights: Tensor, cell: float, xy: Tensor) -> Tensor:
     below = h00 + u * (h10 - h00) + v * (h11 - h10)  # u >= v: the triangle (0,0) (1,0) (1,1)
     above = h00 + v * (h01 - h00) + u * (h11 - h01)  # u < v: the triangle (0,0) (0,1) (1,1)
     return torch.where(u >= v, below, above)
+
+
+class Ground(nn.Module):
+    """The terrain's heights as a module, for the networks that see the ground (paper §4.2): a buffer,
+    so it moves and is saved with them. ``ground(xy [..., 2]) -> [...]``: :func:`height_at`."""
+
+    def __init__(self, heights: Tensor, cell: float):
+        super().__init__()
+        self.register_buffer("heights", heights.detach().float().clone())
+        self.cell = cell
+
+    def forward(self, xy: Tensor) -> Tensor:
+        return height_at(self.heights, self.cell, xy)
+
+    @staticmethod
+    def of(cfg: TerrainConfig) -> Ground | None:
+        """The ground of ``cfg``; None on flat ground (heights are then world z)."""
+        return None if cfg.kind == "flat" else Ground(torch.tensor(make_heights(cfg)), cfg.cell)
+
+    @staticmethod
+    def level() -> Ground:
+        """Flat ground as a :class:`Ground` (height 0 everywhere): for networks trained on rough ground."""
+        return Ground(torch.zeros(2, 2), 1.0)

@@ -110,7 +110,7 @@ class LiveCharacter:
         self.frames_alive += 1
         self._tracked()
         age = torch.tensor([self.frames_alive])
-        if bool(has_failed(sim.pos, kin_next.pos, self.run.character.head, age, self.run.config.gym)[0]):
+        if bool(has_failed(sim, kin_next, self.run.character.head, age, self.run.config.gym)[0]):
             self.falls += 1
             self.restart()
             return False

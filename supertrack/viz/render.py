@@ -17,6 +17,7 @@ import numpy as np
 
 from supertrack.character.character import Character
 from supertrack.errors import SupertrackError
+from supertrack.sim.boxes import BoxConfig, with_boxes
 from supertrack.sim.terrain import TerrainConfig, with_terrain
 from supertrack.state import BodyState
 
@@ -28,12 +29,16 @@ _GRID = """<texture name="grid" type="2d" builtin="checker" rgb1=".32 .36 .4" rg
 
 
 def viz_mjcf(character: Character, puppets: list[tuple[float, float, float, float]],
-             terrain: TerrainConfig | None = None) -> str:
+             terrain: TerrainConfig | None = None, boxes: BoxConfig | None = None) -> str:
     """The character's MJCF plus one mocap-body puppet per colour, a grid floor (on ``terrain``, the
-    gym's ground) and a skybox."""
-    root = ET.fromstring(with_terrain(character.mjcf, terrain or TerrainConfig()))
+    gym's ground), the gym's thrown ``boxes`` (if their mass is above 0) and a skybox."""
+    mjcf = with_terrain(character.mjcf, terrain or TerrainConfig())
+    root = ET.fromstring(mjcf)
     world = root.find("worldbody")
-    bodies = [b for b in world.iter("body")]
+    bodies = [b for b in world.iter("body")]  # the character's, before any boxes
+    if boxes is not None and boxes.mass > 0:
+        root = ET.fromstring(with_boxes(mjcf, boxes))
+        world = root.find("worldbody")
     for k, rgba in enumerate(puppets):
         for b in bodies:
             pb = ET.SubElement(world, "body", name=f"puppet{k}_{b.get('name')}", mocap="true")
@@ -60,10 +65,11 @@ class Scene:
     """A renderer for one character and its puppets; ``frame(...)`` returns an RGB image."""
 
     def __init__(self, character: Character, puppets: int = 1, width: int = 640, height: int = 480,
-                 colours: list[tuple[float, float, float, float]] | None = None, terrain: TerrainConfig | None = None):
+                 colours: list[tuple[float, float, float, float]] | None = None, terrain: TerrainConfig | None = None,
+                 boxes: BoxConfig | None = None):
         colours = colours or [GHOST_RGBA, PREDICTION_RGBA][:puppets]
         try:
-            self.model = mujoco.MjModel.from_xml_string(viz_mjcf(character, colours, terrain))
+            self.model = mujoco.MjModel.from_xml_string(viz_mjcf(character, colours, terrain, boxes))
             self.data = mujoco.MjData(self.model)
             self.renderer = mujoco.Renderer(self.model, height, width)
         except Exception as e:  # no GL: say what to install
@@ -71,7 +77,6 @@ class Scene:
                                   "(apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) or set MUJOCO_GL=osmesa "
                                   "with libosmesa6") from None
         self.nb = character.num_bodies
-        self.nq = mujoco.MjModel.from_xml_string(character.mjcf).nq
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.camera.distance = 3.2
@@ -86,13 +91,13 @@ class Scene:
         self.data.mocap_quat[rows] = state.rot.detach().double().cpu().numpy()
 
     def frame(self, qpos: np.ndarray | None, caption: str = "", follow: np.ndarray | None = None) -> np.ndarray:
-        """Render the simulated character at ``qpos`` (or hidden far away if None). ``[H, W, 3]`` uint8."""
+        """Render the simulated character at ``qpos`` (or hidden far away if None; with the scene's boxes,
+        their coordinates follow the character's). ``[H, W, 3]`` uint8."""
         if qpos is None:
-            self.data.qpos[:] = 0.0
+            self.data.qpos[:] = self.model.qpos0
             self.data.qpos[2] = -50.0
-            self.data.qpos[3] = 1.0
         else:
-            self.data.qpos[: self.nq] = qpos
+            self.data.qpos[: len(qpos)] = qpos
         mujoco.mj_kinematics(self.model, self.data)
         target = follow if follow is not None else self.data.xpos[1]
         target = np.array([target[0], target[1], 0.9])

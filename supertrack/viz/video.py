@@ -38,7 +38,7 @@ def _act(run: Run, shard: GymShard, policy=None):
 
 
 def _qpos(shard: GymShard) -> np.ndarray:
-    return shard.state[0, 1 : 1 + shard.layout.nq].copy()
+    return shard.qpos(0)
 
 
 def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str | None = None,
@@ -47,7 +47,8 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     translucent ghost. A non-cyclic clip that ends restarts from its first frame."""
     shard, c = _shard(run, clip)
     name = run.reference.names[c]
-    scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=run.config.gym.terrain)
+    gym = run.config.gym
+    scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     fps = run.reference.fps
     every = max(1, int(round(fps / VIDEO_FPS)))
     frames = []
@@ -96,7 +97,8 @@ def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup
             x = world_model.step(x, t_rot, t_vel, dt)
             sims.append(_qpos(shard))
             preds.append(x[0])
-    scene = Scene(run.character, 1, width, height, [PREDICTION_RGBA])
+    gym = run.config.gym
+    scene = Scene(run.character, 1, width, height, [PREDICTION_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     images = []
     for k, (q, p) in enumerate(zip(sims, preds, strict=True)):
         scene.set_puppet(0, p)

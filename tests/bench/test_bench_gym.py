@@ -28,3 +28,20 @@ def test_bench_figures_are_consistent(gym: Gym):
     assert 0.0 < out["normalized_episode_length"] <= 1.0
     t = out["shard_ms_per_step"]
     assert t["physics"] > 0 and t["python"] > 0 and t["waiting"] >= 0 and t["idle"] >= 0
+
+
+def test_bench_gym_on_rough_ground_with_boxes_from_the_command_line(tmp_path, capsys):
+    """`bench gym --terrain rough --boxes 5` measures that gym and says so in its JSON."""
+    import json
+
+    from conftest import synthetic_clip
+
+    from supertrack.cli import main
+    from supertrack.mocap.bvh import write_bvh
+
+    take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
+    assert main(["bench", "gym", "--data", str(take), "--characters", "4", "--threads", "1", "--seconds", "1",
+                 "--no-compile", "--terrain", "rough", "--terrain-amplitude", "0.03", "--boxes", "5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["terrain"]["kind"] == "rough" and out["terrain"]["amplitude"] == 0.03 and out["boxes"]["mass"] == 5.0
+    assert out["samples_per_s"] > 0 and out["raw_physics_samples_per_s"] > 0

@@ -98,6 +98,9 @@ def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, c
     assert main(["eval", str(run), "--terrain", "flat", "--episodes", "2", "--max-seconds", "1", "--json",
                  "--no-plots"]) == 0
     assert "terrain" not in json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert main(["eval", str(run), "--no-drift-end", "--episodes", "2", "--max-seconds", "1", "--json",
+                 "--no-plots"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["drift_end"] is False
     assert main(["eval", str(run), "--terrain-amplitude", "-1", "--episodes", "2"]) == 2
     assert "amplitude" in capsys.readouterr().err
     assert np.isfinite(res["normalized_episode_length"])

@@ -1,0 +1,120 @@
+"""What the networks see and learn on rough ground (paper §4.2): each body's height above the ground under it
+(against MuJoCo's ray cast), the drift of the simulated root from the reference's (a worked case), the drift
+loss terms and terminations, and a short training run on rough ground whose losses fall and whose policy is then
+run on the ground it is evaluated on."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from test_trainer import close, fill, make_trainer, tiny_config, train
+
+from supertrack.character.character import Character
+from supertrack.character.reference import Reference
+from supertrack.learn.features import DRIFT_SCALE, local, root_drift
+from supertrack.learn.losses import tracking_terms
+from supertrack.math.quat import quat_from_axis_angle
+from supertrack.sim.step import GymConfig, has_drifted, has_failed
+from supertrack.sim.terrain import Ground, TerrainConfig, make_heights, with_terrain
+from supertrack.state import BodyState
+
+ROUGH = TerrainConfig(kind="rough", amplitude=0.1, wavelength=0.5, size=4.0, cell=0.05, seed=3, tiles=3)
+
+
+def _state(pos: list[list[float]], yaw: float = 0.0) -> BodyState:
+    p = torch.tensor(pos, dtype=torch.float32)
+    rot = quat_from_axis_angle(torch.tensor([0.0, 0.0, 1.0]), torch.tensor(yaw)).expand(p.shape[0], 4).clone()
+    return BodyState(p, torch.zeros_like(p), rot, torch.zeros_like(p))
+
+
+def test_heights_above_the_ground_are_mujocos_ray_distances(character: Character):
+    """Local(X)'s heights on rough ground are each body's distance down to the terrain (mj_ray on the model the gym
+    steps), at 50 random points across the tiles; on flat ground they are world z."""
+    m = mujoco.MjModel.from_xml_string(with_terrain(character.mjcf, ROUGH))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-5.5, 5.5, size=(50, 2))
+    z = rng.uniform(0.2, 1.5, size=50)
+    x = _state([[a, b, c] for (a, b), c in zip(xy, z, strict=True)])
+    heights = local(x, Ground.of(ROUGH)).height
+    hit = np.zeros(1, np.int32)
+    for k in range(50):
+        dist = mujoco.mj_ray(m, d, np.array([xy[k, 0], xy[k, 1], z[k]]), np.array([0.0, 0.0, -1.0]), None, 1, -1,
+                             hit)
+        assert hit[0] >= 0 and float(heights[k]) == pytest.approx(dist, abs=1e-5)
+    assert torch.equal(local(x).height, x.pos[:, 2]) and torch.equal(local(x, Ground.level()).height, x.pos[:, 2])
+
+
+def test_root_drift_of_a_worked_case():
+    """The simulated root yawed 90 degrees at the origin, the reference's 0.5 m along world x and yawed 180: in the
+    simulated root's frame the reference is 0.5 m to its right (-y) and turned a further 90 degrees; the two-axis
+    difference is that of a 90-degree yaw. Identical roots give zeros."""
+    sim = _state([[0.0, 0.0, 0.9]], yaw=math.pi / 2)
+    kin = _state([[0.5, 0.0, 0.9]], yaw=math.pi)
+    d = root_drift(sim.map(lambda t: t[None]), kin.map(lambda t: t[None]))[0] * DRIFT_SCALE
+    assert torch.allclose(d[:3], torch.tensor([0.0, -0.5, 0.0]), atol=1e-6)
+    # two-axis of a yaw of 90 degrees: its x column (0, 1, 0) and y column (-1, 0, 0), less the identity's
+    assert torch.allclose(d[3:], torch.tensor([0.0, 1.0, 0.0, -1.0, 0.0, 0.0]) - torch.tensor([1.0, 0, 0, 0, 1, 0]),
+                          atol=1e-6)
+    assert torch.allclose(root_drift(sim.map(lambda t: t[None]), sim.map(lambda t: t[None])), torch.zeros(1, 9),
+                          atol=1e-6)
+
+
+def test_drift_terms_and_terminations_on_rough_ground_only():
+    """tracking_terms on rough ground adds rpos (L1 of the roots' world offset, per component) and rrot; a root 1.2 m
+    off or turned 100 degrees ends the episode on rough ground once it is 48 frames long, 0.8 m and 80 degrees do
+    not, and on flat ground none does."""
+    kin = _state([[0.0, 0.0, 0.9], [0.0, 0.0, 1.6]])
+    sim = _state([[0.3, 0.0, 0.9], [0.3, 0.0, 1.6]])
+    terms = tracking_terms(sim.map(lambda t: t[None]), kin.map(lambda t: t[None]), Ground.level())
+    assert float(terms["rpos"]) == pytest.approx(0.1) and float(terms["rrot"]) == pytest.approx(0.0, abs=1e-6)
+    assert "rpos" not in tracking_terms(sim, kin)
+    rough, flat = GymConfig(terrain=ROUGH), GymConfig()
+    k = BodyState.stack([kin] * 4, dim=0)
+    s = BodyState.stack([_state([[1.2, 0, 0.9], [1.2, 0, 1.6]]), _state([[0.8, 0, 0.9], [0.8, 0, 1.6]]),
+                         _state([[0, 0, 0.9], [0, 0, 1.6]], yaw=math.radians(100)),
+                         _state([[0, 0, 0.9], [0, 0, 1.6]], yaw=math.radians(80))], dim=0)
+    old = torch.full((4,), 48)
+    assert has_drifted(s, k, old, rough).tolist() == [True, False, True, False]
+    assert not has_drifted(s, k, torch.full((4,), 47), rough).any() and not has_drifted(s, k, old, flat).any()
+    assert has_failed(s, k, 1, old, rough).tolist() == [True, False, True, False]
+    assert not has_failed(s, k, 1, old, flat).any()
+
+
+def test_a_short_run_on_rough_ground_learns_and_sees_the_ground_it_runs_on(character: Character,
+                                                                         reference: Reference, tmp_path: Path):
+    """The cpu preset shrunk, on 6 cm bumps: both networks hold the ground, the policy takes the 9 drift inputs more,
+    the drift terms are calibrated, and over 200 iterations the world model's position loss and the policy's local
+    position and root drift losses fall; saved with the networks, the ground is replaced by flat ground's (height 0)
+    when the run is put on flat ground."""
+    from supertrack.eval.run import Run
+
+    cfg = tiny_config()
+    cfg.gym.terrain = TerrainConfig(**{**ROUGH.__dict__, "amplitude": 0.06, "wavelength": 1.0})
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    pol, wm = tr.models.policy, tr.models.world_model
+    heights = torch.tensor(make_heights(cfg.gym.terrain)).float()
+    assert pol.ground is not None and torch.equal(pol.ground.heights, heights)
+    assert pol.net[0].in_features == 2 * (16 * character.num_bodies + 3) + 9 and wm.ground is not None
+    try:
+        fill(tr)
+        rows = train(tr, 200)
+    finally:
+        close(tr)
+    assert {"rpos", "rrot"} <= set(tr.pol_weights.weights)
+    for key in ("world_model/pos", "policy/lpos", "policy/rpos"):
+        values = [r[key] for r in rows]
+        first, last = statistics.mean(values[:20]), statistics.mean(values[-20:])
+        assert last < 0.95 * first, (key, first, last)
+    assert torch.equal(pol.state_dict()["ground.heights"], pol.ground.heights)  # saved with the networks
+    run = Run(tmp_path, cfg, character, reference, tr.models, tr.iteration, 0)
+    run.on_terrain(TerrainConfig())
+    assert float(run.models.policy.ground.heights.abs().max()) == 0.0
+    assert float(run.models.world_model.ground.heights.abs().max()) == 0.0
