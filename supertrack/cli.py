@@ -107,11 +107,11 @@ def cmd_bench_gym(args: argparse.Namespace) -> None:
 
     threads = args.threads or os.cpu_count() or 1
     _setup_threads(1)  # the gym's tensors are small: torch's own threads would only compete with MuJoCo's
-    world = _with_terrain(GymConfig(), args)
+    world = _with_world(GymConfig(), args)
     _, char, _, gym = build_world(args.data, args.characters, threads, character=args.character,
                                   compile=not args.no_compile, terrain=world.terrain, boxes=world.boxes)
     print(f"bench gym: {char.name}, {args.characters} characters, {threads} threads, {args.seconds:.0f} s"
-          + _terrain_tag(world).replace("_", ", "), flush=True)
+          + _world_tag(world).replace("_", ", "), flush=True)
     result = bench_gym(gym, args.seconds)
     result.update(terrain=dataclasses.asdict(world.terrain), boxes=dataclasses.asdict(world.boxes))
     print(f"gym {result['samples_per_s']:,.0f} samples/s, raw MuJoCo {result['raw_physics_samples_per_s']:,.0f}"
@@ -191,7 +191,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     _finish_training(trainer, args, out)
 
 
-def _add_terrain_args(p: argparse.ArgumentParser, default: str) -> None:
+def _add_world_args(p: argparse.ArgumentParser, default: str) -> None:
     """The ground's flags (``--terrain``, ...) and the thrown boxes' (``--boxes``, ...)."""
     p.add_argument("--terrain", choices=["flat", "rough"], default=None,
                    help=f"the ground: flat, or rough (a seeded heightfield, paper §4.2) (default {default})")
@@ -214,7 +214,7 @@ def _world_changes(args: argparse.Namespace) -> dict[str, dict]:
     return {part: {key: value for key, value in keys.items() if value is not None} for part, keys in given.items()}
 
 
-def _with_terrain(gym_cfg, args: argparse.Namespace):
+def _with_world(gym_cfg, args: argparse.Namespace):
     """``gym_cfg`` on the ground and with the boxes the flags ask for (its own where they ask for none)."""
     changes = _world_changes(args)
     terrain = dataclasses.replace(gym_cfg.terrain, **changes["terrain"])
@@ -227,7 +227,7 @@ def _with_terrain(gym_cfg, args: argparse.Namespace):
     return dataclasses.replace(gym_cfg, terrain=terrain, boxes=boxes)
 
 
-def _terrain_tag(gym_cfg) -> str:
+def _world_tag(gym_cfg) -> str:
     """``""`` on flat ground with no boxes, else e.g. ``"_rough5cm"``, ``"_boxes5kg"`` (for file names)."""
     t, b = gym_cfg.terrain, gym_cfg.boxes
     tag = "" if t.kind == "flat" else f"_{t.kind}{100 * t.amplitude:g}cm" + (f"s{t.seed}" if t.seed else "")
@@ -259,7 +259,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
     if note:
         print(f"note: {note}", flush=True)
-    gym_cfg = _with_terrain(gym_cfg, args)
+    gym_cfg = _with_world(gym_cfg, args)
     if args.no_drift_end:
         gym_cfg = dataclasses.replace(gym_cfg, drift_m=math.inf, drift_rad=math.inf)
     if args.run is not None:
@@ -287,7 +287,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
               f"{args.max_seconds:.0f} s", flush=True)
         result = {**head, **evaluate(char, ref, policy, gym_cfg, cfg, progress=lambda m: print(m, flush=True))}
     if args.run is not None and not args.no_plots:
-        _eval_plots(result, args, name + _terrain_tag(gym_cfg))
+        _eval_plots(result, args, name + _world_tag(gym_cfg))
     if args.per_clip:
         for tag, row in result["per_tag"].items():
             print(f"tag {tag:<24} ({row['clips']} clips) {per_clip_line(row)}")
@@ -323,7 +323,7 @@ def cmd_render(args: argparse.Namespace) -> None:
 
     _setup_threads(1)
     run = open_run(args.run)
-    run.config.gym = _with_terrain(run.config.gym, args)
+    run.config.gym = _with_world(run.config.gym, args)
     run.on_terrain(run.config.gym.terrain)
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
     path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True))
@@ -713,8 +713,9 @@ def cmd_bench_boxes(args: argparse.Namespace) -> None:
         raise SupertrackError(f"--masses {args.masses!r}: one or more masses of 0 kg or more, lightest first")
     _setup_threads(1)
     runs = [open_run(r) for r in args.runs]
+    b = runs[0].config.gym.boxes
     print(f"bench boxes: {len(runs)} run(s), {args.episodes} characters a mass, {args.max_seconds:g} s each; a box "
-          "thrown at each character once a second at 5 m/s", flush=True)
+          f"thrown at each character every {b.every_s:g} s at {b.speed:g} m/s", flush=True)
     result = bench_boxes(runs, masses, args.episodes, args.max_seconds, progress=lambda m: print(m, flush=True))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -817,7 +818,7 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     bg.add_argument("--no-compile", action="store_true", help="eager PyTorch for the per-step maths")
     bg.add_argument("--json", action="store_true", help="print a JSON object as the last line")
-    _add_terrain_args(bg, "flat")
+    _add_world_args(bg, "flat")
     bg.set_defaults(fn=cmd_bench_gym)
 
     tr = sub.add_parser("train", help="train a SuperTrack world model and policy")
@@ -840,7 +841,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="policy-body: train only the policy's last layer (fine-tuning with --init-from)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a setting, e.g. --set policy.lr=1e-4 --set keep_fraction=0.5 --set policy_lag=8")
-    _add_terrain_args(tr, "flat; --set gym.terrain.wavelength=... and the others")
+    _add_world_args(tr, "flat; --set gym.terrain.wavelength=... and the others")
     tr.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     tr.set_defaults(fn=cmd_train)
 
@@ -858,7 +859,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", default=None,
                     help="evaluate this checkpoint of the run instead of its last: best (RUN/best.pt, kept when "
                          "the training curve peaked), a file in RUN/snapshots/, or a path")
-    _add_terrain_args(ev, "the run's own")
+    _add_world_args(ev, "the run's own")
     ev.add_argument("--no-drift-end", action="store_true",
                     help="on rough ground, end episodes by falls only, not also when the root has drifted 1 m or "
                          "turned 90 degrees from the reference's (paper §4.2)")
@@ -870,7 +871,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif")
     rd.add_argument("--seconds", type=float, default=10.0, help="length (default 10)")
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
-    _add_terrain_args(rd, "the run's own")
+    _add_world_args(rd, "the run's own")
     rd.set_defaults(fn=cmd_render)
 
     vw = sub.add_parser("view", help="a web page with the policy tracking a clip live, the mocap as a ghost")
