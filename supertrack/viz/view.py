@@ -67,6 +67,7 @@ class Viewer:
         self.follow = True
         self._step_once = False
         self.last_move = "stop"  # the stick's last move (a SteeredCharacter)
+        self.last_view = (-1.0, 1.0)  # and the camera's forward on the ground it was seen from (not normalised here)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.steps = 0
@@ -183,6 +184,7 @@ class Viewer:
                      "stop": (0.0, 0.0)}[move]
         with self._lock:
             self.live.steer(torch.tensor(direction, dtype=torch.float64), run)
+        self.last_view = (float(fx), float(fy))  # the camera's forward on the ground that this move was seen from
         self.last_move = move
 
     # -- stepping ----------------------------------------------------------------------------

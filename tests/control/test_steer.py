@@ -4,6 +4,7 @@ tracks its frames; on the page a key press turns the controller's desired direct
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -104,8 +105,10 @@ def test_a_key_press_on_the_page_turns_the_controllers_desired_direction(untrain
         assert float(live.reference.desired_vel.norm()) == pytest.approx(WALK_SPEED)
         viewer.last_move = ""
         pressed("d", "right")
+        fx, fy = viewer.last_view  # right of the camera's forward at that press: (fy, -fx)
+        assert live.desired_heading == pytest.approx(math.degrees(math.atan2(-fx, fy)), abs=1e-6)
         turn = (live.desired_heading - forward + 180) % 360 - 180
-        assert turn == pytest.approx(-90.0, abs=2.0)  # within 2 degrees: the follow camera moves with the character
+        assert turn == pytest.approx(-90.0, abs=15.0)  # the follow camera turns a little between the presses
         viewer.last_move = ""
         pressed("Shift+W", "forward")
         assert float(live.reference.desired_vel.norm()) == pytest.approx(RUN_SPEED)
