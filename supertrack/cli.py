@@ -216,15 +216,9 @@ def _world_changes(args: argparse.Namespace) -> dict[str, dict]:
 
 def _with_world(gym_cfg, args: argparse.Namespace):
     """``gym_cfg`` on the ground and with the boxes the flags ask for (its own where they ask for none)."""
-    changes = _world_changes(args)
-    terrain = dataclasses.replace(gym_cfg.terrain, **changes["terrain"])
-    boxes = dataclasses.replace(gym_cfg.boxes, **changes["boxes"])
-    try:
-        terrain.validate()
-        boxes.validate()
-    except ValueError as e:
-        raise SupertrackError(str(e)) from None
-    return dataclasses.replace(gym_cfg, terrain=terrain, boxes=boxes)
+    from supertrack.sim.step import with_world
+
+    return with_world(gym_cfg, **_world_changes(args))
 
 
 def _world_tag(gym_cfg) -> str:
@@ -251,19 +245,16 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
         db = load_database(args.data or DEFAULT_DATA)
         char = get_character("auto", db)
-        ref, gym_cfg, policy, name = build_reference(db.clips, char, db.weights), GymConfig(), zero_policy, "zero"
-        tags = db.tags
+        ref, policy, name = build_reference(db.clips, char, db.weights), zero_policy, "zero"
+        gym_cfg, tags = _with_world(GymConfig(), args), db.tags
     else:
-        run = open_run(args.run, args.data, getattr(args, "checkpoint", None))
+        run = open_run(args.run, args.data, getattr(args, "checkpoint", None), world=_world_changes(args))
         char, ref, gym_cfg, note, tags = run.character, run.reference, run.config.gym, run.data_note, run.tags
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
     if note:
         print(f"note: {note}", flush=True)
-    gym_cfg = _with_world(gym_cfg, args)
     if args.no_drift_end:
         gym_cfg = dataclasses.replace(gym_cfg, drift_m=math.inf, drift_rad=math.inf)
-    if args.run is not None:
-        run.on_terrain(gym_cfg.terrain)
     cfg = EvalConfig(args.episodes, args.max_seconds, args.seed)
     head = {"policy": name, "run": args.run, "clips": ref.names, **({"data_note": note} if note else {})}
     if gym_cfg.terrain.kind != "flat":
@@ -322,9 +313,7 @@ def cmd_render(args: argparse.Namespace) -> None:
     from supertrack.viz.video import render_tracking
 
     _setup_threads(1)
-    run = open_run(args.run)
-    run.config.gym = _with_world(run.config.gym, args)
-    run.on_terrain(run.config.gym.terrain)
+    run = open_run(args.run, world=_world_changes(args))
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
     path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True))
     print(f"wrote {path}")

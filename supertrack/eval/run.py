@@ -17,7 +17,8 @@ from supertrack.learn import checkpoint
 from supertrack.learn.config import TrainConfig, from_dict
 from supertrack.learn.trainer import Models, build_models, empty_stats
 from supertrack.mocap.database import load_database
-from supertrack.sim.terrain import Ground, TerrainConfig
+from supertrack.sim.step import GymConfig, with_world
+from supertrack.sim.terrain import Ground
 
 
 @dataclass
@@ -36,12 +37,14 @@ class Run:
     data_note: str | None = None  # set when the reference is of data the run was not trained on
     tags: list[set[str]] | None = None  # each clip's tags (the database's), in the reference's order
 
-    def on_terrain(self, terrain: TerrainConfig) -> None:
-        """Let networks that see the ground (trained on rough ground, §4.2) see ``terrain``, the ground they
-        are now run on (flat: height 0 everywhere); networks trained on flat ground stay as they are."""
+    def set_world(self, gym: GymConfig) -> None:
+        """Run from now on with the gym settings ``gym`` (another ground, boxes): they become
+        ``config.gym``, and networks that see the ground (trained on rough ground, §4.2) see its terrain
+        (flat: height 0 everywhere); networks trained on flat ground see none either way."""
+        self.config.gym = gym
         for net in (self.models.policy, self.models.world_model):
             if net is not None and getattr(net, "ground", None) is not None:
-                net.ground = Ground.of(terrain) or Ground.level()
+                net.ground = Ground.of(gym.terrain) or Ground.level()
 
     def world_model(self):
         """The trained world model; a clear error for a PPO run."""
@@ -50,11 +53,13 @@ class Run:
         return self.models.world_model
 
 
-def open_run(path: str | Path, data: str | list[str] | None = None, weights: str | Path | None = None) -> Run:
+def open_run(path: str | Path, data: str | list[str] | None = None, weights: str | Path | None = None,
+             world: dict[str, dict] | None = None) -> Run:
     """Load ``path`` (a run folder). ``data`` replaces the run's own data spec for the reference;
     ``weights`` names another checkpoint of the run (a file in ``snapshots/``, or a path) to load
     instead of its last one. Where the run kept an average of its policy's weights
-    (``policy.ema``), that average is the policy."""
+    (``policy.ema``), that average is the policy. ``world`` changes the ground and boxes it is run
+    with (``{"terrain": {"amplitude": 0.1}, "boxes": {"mass": 5}}``; :meth:`Run.set_world`)."""
     path = Path(path)
     if not (path / "config.yaml").exists() or not (path / checkpoint.CHECKPOINT).exists():
         raise SupertrackError(f"{path} is not a run folder (needs config.yaml and {checkpoint.CHECKPOINT})")
@@ -82,8 +87,11 @@ def open_run(path: str | Path, data: str | list[str] | None = None, weights: str
         algorithm = "supertrack"
     models.policy.load_state_dict(state.get("policy_ema", state["policy"]))
     models.policy.eval()
-    return Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]), algorithm,
-               note, db.tags)
+    run = Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]), algorithm,
+              note, db.tags)
+    if world:
+        run.set_world(with_world(cfg.gym, **world))
+    return run
 
 
 def checkpoint_file(path: Path, weights: str) -> Path:

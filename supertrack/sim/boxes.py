@@ -75,6 +75,6 @@ def throw(target_w: Tensor, angle: Tensor, cfg: BoxConfig) -> tuple[Tensor, Tens
     return start, -cfg.speed * away + up
 
 
-def throw_angles(n: int, seed: int) -> Tensor:
-    """``[n]`` seeded directions, uniform around the circle."""
-    return (torch.rand(n, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * 2 - 1) * math.pi
+def throw_angles(n: int, gen: torch.Generator) -> Tensor:
+    """``[n]`` directions (radians), uniform around the circle, drawn from ``gen``."""
+    return (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -29,7 +28,7 @@ from torch import Tensor
 from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
-from supertrack.sim.boxes import throw, with_boxes
+from supertrack.sim.boxes import throw, throw_angles, with_boxes
 from supertrack.sim.step import START_POOL, Ends, GymConfig, Placement, Policy, StepMaths, Targets, zero_policy
 from supertrack.sim.terrain import with_terrain
 from supertrack.state import BodyState, FrameLayout
@@ -333,8 +332,7 @@ class GymShard:
         k = (self._box_clock // self._box_every - 1) % cfg.count  # which box: the oldest
         chest = 0.5 * (sim.pos[:, 0] + sim.pos[:, self.character.head]).double()  # [N, 3]
         aim = chest + cfg.flight_s * sim.vel[:, 0].double()
-        angle = (torch.rand(n, generator=self._box_gen, dtype=torch.float64) * 2 - 1) * math.pi
-        start, vel = throw(aim, angle, cfg)
+        start, vel = throw(aim, throw_angles(n, self._box_gen), cfg)
         q, v = 1 + self.layout.nq + 7 * k, self._qvel_at + self.layout.nv + 6 * k  # box k's free joint
         self.state[:, q : q + 3] = start.numpy()
         self.state[:, q + 3 : q + 7] = (1.0, 0.0, 0.0, 0.0)

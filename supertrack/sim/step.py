@@ -17,6 +17,7 @@ Per control step (METHOD.md §4):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_angle
 from supertrack.math.targets import ALPHA, TARGETS, masked_pd_targets
 from supertrack.sim.boxes import BoxConfig
-from supertrack.sim.terrain import TerrainConfig, height_at, make_heights
+from supertrack.sim.terrain import Ground, TerrainConfig
 from supertrack.state import BodyState, FrameLayout
 
 START_POOL = 1024  # random starts a shard draws and places at a time
@@ -64,6 +65,15 @@ class GymConfig:
     seed: int = 0
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
     boxes: BoxConfig = field(default_factory=BoxConfig)  # boxes thrown at each character (none by default; §5.1.7)
+
+
+def with_world(cfg: GymConfig, terrain: dict | None = None, boxes: dict | None = None) -> GymConfig:
+    """``cfg`` with some of its ground's and boxes' settings changed (``{"amplitude": 0.1}``, say;
+    the rest as they are), checked."""
+    out = dataclasses.replace(cfg, terrain=dataclasses.replace(cfg.terrain, **(terrain or {})),
+                              boxes=dataclasses.replace(cfg.boxes, **(boxes or {})))
+    check_gym(out)
+    return out
 
 
 def check_gym(cfg: GymConfig) -> None:
@@ -185,8 +195,7 @@ class StepMaths:
         self.ref = ref
         self.lift = lift  # [F] height that lifts each reference frame clear of the floor
         self.cfg = cfg
-        # The terrain's heights [S, S] (None: flat ground), for the ground under the reference.
-        self.ground = None if cfg.terrain.kind == "flat" else torch.tensor(make_heights(cfg.terrain))
+        self.ground = Ground.of(cfg.terrain)  # the ground under the reference (None: flat)
         self.frame_layout = FrameLayout(kin.character.num_bodies, kin.character.num_joints)
         self.compiled = compile = cfg.compile
         wrap = (lambda f: torch.no_grad()(torch.compile(f, dynamic=False))) if compile else torch.no_grad()
@@ -231,7 +240,7 @@ class StepMaths:
         §4.2). On flat ground, ``frame`` itself."""
         if self.ground is None:
             return frame
-        rise = height_at(self.ground, self.cfg.terrain.cell, frame.kin.pos[:, 0, :2].double()).float()  # [N]
+        rise = self.ground(frame.kin.pos[:, 0, :2].double()).float()  # [N]
         kin = frame.kin
         up = torch.zeros_like(kin.pos)
         up[..., 2] = rise[:, None]

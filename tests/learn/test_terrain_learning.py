@@ -20,7 +20,7 @@ from supertrack.character.reference import Reference
 from supertrack.learn.features import DRIFT_SCALE, local, root_drift
 from supertrack.learn.losses import tracking_terms
 from supertrack.math.quat import quat_from_axis_angle
-from supertrack.sim.step import GymConfig, has_drifted, has_failed
+from supertrack.sim.step import GymConfig, has_drifted, has_failed, with_world
 from supertrack.sim.terrain import Ground, TerrainConfig, make_heights, with_terrain
 from supertrack.state import BodyState
 
@@ -115,6 +115,7 @@ def test_a_short_run_on_rough_ground_learns_and_sees_the_ground_it_runs_on(chara
         assert last < 0.95 * first, (key, first, last)
     assert torch.equal(pol.state_dict()["ground.heights"], pol.ground.heights)  # saved with the networks
     run = Run(tmp_path, cfg, character, reference, tr.models, tr.iteration, 0)
-    run.on_terrain(TerrainConfig())
+    run.set_world(with_world(cfg.gym, terrain={"kind": "flat"}))
+    assert run.config.gym.terrain.kind == "flat" and run.config.gym.terrain.seed == cfg.gym.terrain.seed
     assert float(run.models.policy.ground.heights.abs().max()) == 0.0
     assert float(run.models.world_model.ground.heights.abs().max()) == 0.0

@@ -56,6 +56,7 @@ def test_a_throw_reaches_its_target_after_distance_over_speed():
 
 
 def test_throw_directions_are_seeded_and_all_round():
-    a = throw_angles(400, seed=2)
-    assert torch.equal(a, throw_angles(400, seed=2)) and not torch.equal(a, throw_angles(400, seed=3))
+    seeded = lambda seed: torch.Generator().manual_seed(seed)
+    a = throw_angles(400, seeded(2))
+    assert torch.equal(a, throw_angles(400, seeded(2))) and not torch.equal(a, throw_angles(400, seeded(3)))
     assert float(a.min()) < -2.8 and float(a.max()) > 2.8
