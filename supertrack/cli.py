@@ -182,11 +182,17 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     if args.resume and (args.init_from or args.freeze):
         raise SupertrackError("--resume continues a run from its own checkpoint: --init-from and --freeze start one")
+    if args.ray_address is not None and not args.gatherers:
+        raise SupertrackError("--ray-address is where --gatherers run: give --gatherers N too")
+    gatherers = {"count": args.gatherers, "address": args.ray_address}
     args.set = [f"gym.{part}.{key}={value}" for part, keys in _world_changes(args).items()
-                for key, value in keys.items()] + (args.set or [])
+                for key, value in keys.items()] \
+        + [f"gatherers.{key}={value}" for key, value in gatherers.items() if value is not None] + (args.set or [])
     out, cfg, char, ref = _prepare_run(args, load_yaml, new_run)
+    g = cfg.gatherers
+    where = f" in {g.count} Ray gatherer(s)" + (f" on {g.address}" if g.address else "") if g.count else ""
     print(f"train: {char.name} on {_clip_names(ref.names)} ({ref.num_frames} frames), preset {cfg.preset}, "
-          f"{cfg.gym.characters} characters; run folder {out}", flush=True)
+          f"{cfg.gym.characters} characters{where}; run folder {out}", flush=True)
     trainer = Trainer(cfg, char, ref, out, resume=args.resume, progress=lambda m: print(m, flush=True))
     _finish_training(trainer, args, out)
 
@@ -667,6 +673,33 @@ def cmd_bench_train_step(args: argparse.Namespace) -> None:
         _print_json(r)
 
 
+def cmd_bench_gatherers(args: argparse.Namespace) -> None:
+    from supertrack.bench.gatherers import COUNTS, bench_gatherers
+
+    try:
+        counts = COUNTS if args.counts is None else tuple(int(c) for c in args.counts.split(",") if c.strip())
+    except ValueError:
+        raise SupertrackError(f"--counts {args.counts!r}: numbers of gatherers, comma-separated (e.g. 0,1,2)") from None
+    if not counts or min(counts) < 0:
+        raise SupertrackError(f"--counts {args.counts!r}: one or more counts of 0 (in-process) or more")
+    if args.minutes * 60 <= args.warmup_s:
+        raise SupertrackError(f"--minutes {args.minutes:g} leaves nothing after --warmup-s {args.warmup_s:g}")
+    out = args.out or f"runs/gatherers_{_slug(args.data)}"
+    print(f"bench gatherers: {args.data}, {', '.join(map(str, counts))} gatherers, {args.minutes:g} min each, rates "
+          f"after {args.warmup_s:g} s", flush=True)
+    r = bench_gatherers(args.data, counts, args.minutes, args.warmup_s, out, args.seed, args.set,
+                        progress=lambda m: print(m, flush=True))
+    for run in r["runs"]:
+        print(f"{run['gatherers']} gatherers: {run['iterations_per_s']:.2f} iterations/s "
+              f"(x{run['iterations_ratio']}), {run['samples_per_s']:,.0f} samples/s (x{run['samples_ratio']}), "
+              f"policy lag {run['policy_lag_it']} updates, {run['gatherer_restarts']} restarts")
+    print(f"against {r['baseline']}, same benchmark; cpu {r['cpu']}, {r['cores']} cores; wrote {out}/gatherers.json")
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "gatherers.json").write_text(json.dumps(r, indent=1))
+    if args.json:
+        _print_json(r)
+
+
 def cmd_bench_push(args: argparse.Namespace) -> None:
     from supertrack.bench.push import FORCES_N, bench_push
     from supertrack.eval.run import open_run
@@ -831,6 +864,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a setting, e.g. --set policy.lr=1e-4 --set keep_fraction=0.5 --set policy_lag=8")
     _add_world_args(tr, "flat; --set gym.terrain.wavelength=... and the others")
+    tr.add_argument("--gatherers", type=int, default=None, metavar="N",
+                    help="run the gym in N Ray actors (its characters split between them) instead of in-process; "
+                         "needs pip install -e '.[ray]'; --set gatherers.threads=... and the others")
+    tr.add_argument("--ray-address", default=None, metavar="ADDR",
+                    help="with --gatherers, join this Ray cluster (e.g. auto, or ray://head:10001) instead of "
+                         "starting a local Ray")
     tr.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     tr.set_defaults(fn=cmd_train)
 
@@ -900,6 +939,19 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting (repeatable)")
     bt.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bt.set_defaults(fn=cmd_bench_train_step)
+
+    bg = bench.add_parser("gatherers", help="iterations/s and samples/s with the gym in-process and in Ray gatherers")
+    bg.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
+    bg.add_argument("--counts", default=None, help="gatherers of each run, comma-separated (default 0,1,2; 0: "
+                                                   "in-process; the first is the baseline)")
+    bg.add_argument("--minutes", type=float, default=5.0, help="training time of each run (default 5)")
+    bg.add_argument("--warmup-s", type=float, default=150.0,
+                    help="seconds of each run left out of its rates: compiles, Ray start, first fill (default 150)")
+    bg.add_argument("--seed", type=int, default=0, help="seed of every run (default 0)")
+    bg.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting of every run (repeatable)")
+    bg.add_argument("--out", default=None, help="folder (default runs/gatherers_<data>)")
+    bg.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bg.set_defaults(fn=cmd_bench_gatherers)
 
     bp = bench.add_parser("push", help="the largest push a policy survives (DeepMimic's protocol)")
     bp.add_argument("run", help="run folder")

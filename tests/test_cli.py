@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -220,3 +222,11 @@ def test_data_tags_name_files_and_folders_after_the_data():
     assert _data_tag("../shared/data/lafan1") == "lafan1"
     assert _data_tag("../shared/data/lafan1#exclude=obstacles") == "lafan1_exclude_obstacles"
     assert _data_tag("takes/dance1_subject1.bvh#seconds=0-30") == "dance1_subject1_seconds_0-30"
+
+
+def test_ray_address_needs_gatherers_and_ray_is_not_imported_without_them(capsys: pytest.CaptureFixture[str]):
+    assert main(["train", "--ray-address", "auto", "--iterations", "1"]) == 2
+    assert "give --gatherers N too" in capsys.readouterr().err
+    code = ("import sys, supertrack.cli, supertrack.learn.trainer, supertrack.learn.collector; "
+            "print('ray' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"

@@ -61,10 +61,14 @@ class Collector:
 
     def update_policy(self, policy: Policy, version: int) -> None:
         """Copy the learner's weights into the gym's policy."""
-        state = {k: v.detach().to("cpu", copy=True) for k, v in policy.state_dict().items()}
+        self.load_weights(cpu_weights(policy), version, policy)
+
+    def load_weights(self, state: dict, version: int, template: Policy) -> None:
+        """Load the weights ``state`` (of the learner's policy after ``version`` updates) into the gym's
+        policy; the first time, the gym's policy is made a copy of ``template`` (it ran the zero policy)."""
         with self.lock:
             if self.policy is None:
-                self.policy = copy.deepcopy(policy).cpu().eval()
+                self.policy = copy.deepcopy(template).cpu().eval()
             self.policy.load_state_dict(state)
             self.policy_version = version
 
@@ -101,6 +105,7 @@ class Collector:
 
     def _pull(self) -> None:
         for ep in self.gym.step(self.act, steps=self.steps_per_pull):
+            ep.policy_version = self.policy_version  # of its last frames' policy
             self.episodes.put((ep, self._keep()))
         self.samples += self.steps_per_pull * self.gym.num_characters
 
@@ -142,3 +147,8 @@ class Collector:
                 out.append(self.episodes.get_nowait())
             except queue.Empty:
                 return out
+
+
+def cpu_weights(policy: Policy) -> dict:
+    """A copy of ``policy``'s weights (normalisers included) on the CPU, for a gym's copy of it."""
+    return {k: v.detach().to("cpu", copy=True) for k, v in policy.state_dict().items()}

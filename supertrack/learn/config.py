@@ -51,6 +51,18 @@ class PolicyConfig:
 
 
 @dataclass
+class GathererConfig:
+    """Gathering in other processes with Ray (:mod:`supertrack.learn.gatherers`); 0 gatherers: the gym
+    runs in the learner's process."""
+
+    count: int = 0  # Ray actors, each a gym of gym.characters / count characters
+    address: str = ""  # a Ray cluster to join ("auto", "ray://host:10001", ...); "": a local Ray for the run
+    threads: int = 1  # gym threads (shards) in each gatherer
+    cpus: float = 1.0  # CPUs each gatherer asks Ray for
+    max_failures: int = 3  # a gatherer's replacements dying before returning anything, in a row, stop the run
+
+
+@dataclass
 class LossScale:
     """A multiplier of each loss term's calibrated weight (1: as calibrated), e.g. ``--set
     loss_scale.lvel=5`` (the paper's Fig. 9 run): the world model's ``pos vel rot ang`` and the
@@ -99,6 +111,7 @@ class TrainConfig:
     # The gym's steps in the learner's thread between updates (with learner_threads > 1 both phases
     # take every core in turn) instead of on a thread of their own beside the learner.
     gym_inline: bool = False
+    gatherers: GathererConfig = field(default_factory=GathererConfig)  # the gym in Ray actors instead
     seed: int = 0
     log_every_s: float = 10.0
     checkpoint_every_s: float = 60.0

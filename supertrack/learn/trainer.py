@@ -95,6 +95,10 @@ def check_config(cfg: TrainConfig) -> None:
         raise SupertrackError(f"init_parts={cfg.init_parts!r}: one of {list(INIT_PARTS)}")
     if cfg.freeze not in FREEZE:
         raise SupertrackError(f"freeze={cfg.freeze!r}: one of {list(FREEZE)}")
+    g = cfg.gatherers
+    if g.count < 0 or g.threads < 1 or g.cpus <= 0 or g.max_failures < 1:
+        raise SupertrackError(f"gatherers: count >= 0, threads >= 1, cpus > 0 and max_failures >= 1 (got count "
+                              f"{g.count}, threads {g.threads}, cpus {g.cpus}, max_failures {g.max_failures})")
 
 
 class Trainer:
@@ -147,11 +151,21 @@ class Trainer:
             self._restore(self.state)
         self.buffer = Buffer(cfg.buffer_frames, character.num_bodies, character.num_joints, seed=cfg.seed)
         self.snapshot_clock = checkpoint.SnapshotClock(cfg.snapshot_every_s, self.seconds_before)
-        self.gym = Gym(character, reference, cfg.gym)
         given = self.iteration or (cfg.init_from and "policy" in INIT_PARTS[cfg.init_parts])  # else: the zero policy
-        self.collector = Collector(self.gym, self.models.policy if given else None, cfg.policy.sigma,
-                                   cfg.keep_fraction, seed=cfg.seed + 1,
-                                   steps_per_pull=max(1, cfg.gym_steps_per_iteration), inline=cfg.gym_inline)
+        steps = max(1, cfg.gym_steps_per_iteration)
+        if cfg.gatherers.count > 0:  # the gym in Ray actors; Ray imported only then
+            from supertrack.learn.gatherers import Gatherers
+
+            self.gym = None
+            self.collector = Gatherers(character, reference, cfg.gym, cfg.gatherers, self.models.policy, not given,
+                                       cfg.policy.sigma, cfg.keep_fraction, seed=cfg.seed + 1, steps_per_pull=steps,
+                                       progress=progress)
+        else:
+            self.gym = Gym(character, reference, cfg.gym)
+            self.collector = Collector(self.gym, self.models.policy if given else None, cfg.policy.sigma,
+                                       cfg.keep_fraction, seed=cfg.seed + 1, steps_per_pull=steps,
+                                       inline=cfg.gym_inline)
+        self.lags: deque[int] = deque(maxlen=200)  # learner updates since the policy of each new episode's end
         self.recent_lengths: deque[int] = deque(maxlen=200)
         self.out.mkdir(parents=True, exist_ok=True)
         save_yaml(cfg, self.out / "config.yaml")
@@ -370,6 +384,9 @@ class Trainer:
         age = self.buffer.age(self.iteration)
         if age is not None:
             out["buffer/mean_age_it"], out["buffer/max_age_it"] = age
+        if self.lags:
+            out["gym/policy_lag_it"] = sum(self.lags) / len(self.lags)
+        out.update(getattr(self.collector, "stats", dict)())
         out["memory/max_rss_mb"] = max_rss_mb()
         return out
 
@@ -390,6 +407,8 @@ class Trainer:
         """Pull the gym's finished episodes into the buffer (waiting up to ``wait_s`` for one)."""
         for ep, keep in self.collector.drain(wait_s):
             self.recent_lengths.append(ep.length - 1)
+            if ep.policy_version >= 0:
+                self.lags.append(self.iteration - ep.policy_version)
             if keep and bool(torch.isfinite(ep.sim.pos).all()):  # a diverged episode teaches nothing
                 self.buffer.add(ep, stamp=self.iteration)
 
@@ -441,7 +460,8 @@ class Trainer:
 
     def close(self) -> None:
         self.collector.stop()
-        self.gym.close()
+        if self.gym is not None:
+            self.gym.close()
 
     def write_log(self, terms: dict, budget: Budget) -> None:
         row = {"iteration": self.iteration, "samples": self.samples, "seconds": round(self.seconds, 1),

@@ -47,6 +47,7 @@ class Episode:
     layout: FrameLayout
     clip: int
     fell: bool
+    policy_version: int = -1  # the learner iteration whose weights made its last frames (-1: not stamped)
 
     @staticmethod
     def pack(sim: BodyState, kin: BodyState, target_rot: Tensor, target_vel: Tensor, clip: int, fell: bool) -> Episode:
