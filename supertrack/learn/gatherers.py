@@ -139,6 +139,7 @@ class Gatherers:
         self._worker = {"sigma": sigma, "keep_fraction": keep_fraction, "steps_per_pull": steps_per_pull}
         self._seed = seed
         self._weights = None  # the ObjectRef of the newest weights (None: none put yet)
+        self._back: list[tuple[Episode, bool]] = []  # episodes of pulls taken in, not yet drained
         self._actor_cls = ray.remote(num_cpus=cfg.cpus)(GymWorker)
         self.slots = [self._spawn(i, generation=0) for i in range(cfg.count)]
 
@@ -159,8 +160,10 @@ class Gatherers:
         return self
 
     def feed(self) -> None:
-        """One iteration's worth of gathering: throttled, one more pull for each idle gatherer (free-
-        running ones need nothing). Never waits."""
+        """One iteration's worth of gathering: throttled, one more pull for each idle gatherer (the
+        pulls back since the last call taken in first, so that a gatherer as fast as the learner pulls
+        every iteration; free-running ones need nothing). Never waits."""
+        self._poll(0.0)
         if self.throttled:
             for slot in self.slots:
                 if slot.pending is None:
@@ -176,15 +179,23 @@ class Gatherers:
         self.policy_version = version
 
     def drain(self, wait_s: float = 0.0) -> list[tuple[Episode, bool]]:
-        """The episodes of every pull back since the last call (waiting up to ``wait_s`` for the first
-        one), each with whether it is kept; a dead gatherer is replaced here."""
+        """The episodes of every pull back since the last call (waiting up to ``wait_s`` for one if
+        none is), each with whether it is kept."""
+        if not self._back:
+            self._poll(wait_s)
+        out, self._back = self._back, []
+        return out
+
+    def _poll(self, wait_s: float) -> None:
+        """Take in the pulls that are back (waiting up to ``wait_s`` for the first), their episodes
+        kept for :meth:`drain`; a dead gatherer is replaced here."""
         pending = {slot.pending: slot for slot in self.slots if slot.pending is not None}
         if not pending:
-            return []
+            return
         ready, _ = self.ray.wait(list(pending), num_returns=len(pending), timeout=0)
         if not ready and wait_s > 0:
             ready, _ = self.ray.wait(list(pending), num_returns=1, timeout=wait_s)
-        out: list[tuple[Episode, bool]] = []
+        out = self._back
         for ref in ready:
             slot = pending[ref]
             slot.pending = None
@@ -199,7 +210,6 @@ class Gatherers:
             out.extend(episodes)
             if not self.throttled:
                 self._submit(slot)
-        return out
 
     def stop(self) -> None:
         """End every gatherer (and the local Ray, if this started it)."""

@@ -153,3 +153,19 @@ def test_a_trainer_with_two_gatherers_trains_and_logs_the_lag(local_ray, charact
     assert last["gatherers/count"] == 2 and last["gatherers/restarts"] == 0
     assert 0 <= last["gym/policy_lag_it"] <= 40
     assert all(torch.isfinite(torch.tensor(r["world_model/pos"])) for r in rows)
+
+
+def test_a_pull_back_before_the_next_feed_is_followed_by_another_at_once(local_ray, character: Character,
+                                                                        reference: Reference):
+    """A throttled gatherer as fast as the learner pulls every iteration, not every other one."""
+    g, _ = make_gatherers(character, reference, [], count=1)
+    try:
+        g.start()
+        first = g.slots[0].pending
+        ray.wait([first], timeout=120)
+        g.feed()  # takes the finished pull in and sends the next in the same call
+        slot = g.slots[0]
+        assert slot.returned == 1 and slot.pending is not None and slot.pending != first
+        assert g.samples == 32  # one pull of 4 steps of its 8 characters, taken in
+    finally:
+        g.stop()
