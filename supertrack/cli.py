@@ -673,15 +673,26 @@ def cmd_bench_train_step(args: argparse.Namespace) -> None:
         _print_json(r)
 
 
+def _number_list(text: str | None, default: tuple, kind, flag: str, unit: str, example: str, rule: str,
+                 ascending: bool = False) -> tuple:
+    """``default`` if ``text`` is None, else its comma-separated numbers (each ``kind``), all 0 or more
+    (and in ascending order with ``ascending``); a bad list is a clear error naming ``flag``."""
+    if text is None:
+        return default
+    try:
+        values = tuple(kind(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise SupertrackError(f"{flag} {text!r}: {unit}, comma-separated (e.g. {example})") from None
+    if not values or min(values) < 0 or (ascending and list(values) != sorted(values)):
+        raise SupertrackError(f"{flag} {text!r}: {rule}")
+    return values
+
+
 def cmd_bench_gatherers(args: argparse.Namespace) -> None:
     from supertrack.bench.gatherers import COUNTS, bench_gatherers
 
-    try:
-        counts = COUNTS if args.counts is None else tuple(int(c) for c in args.counts.split(",") if c.strip())
-    except ValueError:
-        raise SupertrackError(f"--counts {args.counts!r}: numbers of gatherers, comma-separated (e.g. 0,1,2)") from None
-    if not counts or min(counts) < 0:
-        raise SupertrackError(f"--counts {args.counts!r}: one or more counts of 0 (in-process) or more")
+    counts = _number_list(args.counts, COUNTS, int, "--counts", "numbers of gatherers", "0,1,2",
+                          "one or more counts of 0 (in-process) or more")
     if args.minutes * 60 <= args.warmup_s:
         raise SupertrackError(f"--minutes {args.minutes:g} leaves nothing after --warmup-s {args.warmup_s:g}")
     out = args.out or f"runs/gatherers_{_slug(args.data)}"
@@ -704,12 +715,8 @@ def cmd_bench_push(args: argparse.Namespace) -> None:
     from supertrack.bench.push import FORCES_N, bench_push
     from supertrack.eval.run import open_run
 
-    try:
-        forces = FORCES_N if args.forces is None else tuple(float(f) for f in args.forces.split(",") if f.strip())
-    except ValueError:
-        raise SupertrackError(f"--forces {args.forces!r}: newtons, comma-separated (e.g. 0,200,400)") from None
-    if not forces or min(forces) < 0:
-        raise SupertrackError(f"--forces {args.forces!r}: one or more sizes of 0 N or more")
+    forces = _number_list(args.forces, FORCES_N, float, "--forces", "newtons", "0,200,400",
+                          "one or more sizes of 0 N or more")
     _setup_threads(1)
     run = open_run(args.run, None, args.checkpoint)
     print(f"bench push: {args.run} (iteration {run.iteration}), {args.episodes} characters a size, a push of "
@@ -727,12 +734,8 @@ def cmd_bench_boxes(args: argparse.Namespace) -> None:
     from supertrack.eval.plots import plot_boxes
     from supertrack.eval.run import open_run
 
-    try:
-        masses = MASSES_KG if args.masses is None else tuple(float(m) for m in args.masses.split(",") if m.strip())
-    except ValueError:
-        raise SupertrackError(f"--masses {args.masses!r}: kilograms, comma-separated (e.g. 0,2,5)") from None
-    if not masses or min(masses) < 0 or list(masses) != sorted(masses):
-        raise SupertrackError(f"--masses {args.masses!r}: one or more masses of 0 kg or more, lightest first")
+    masses = _number_list(args.masses, MASSES_KG, float, "--masses", "kilograms", "0,2,5",
+                          "one or more masses of 0 kg or more, lightest first", ascending=True)
     _setup_threads(1)
     runs = [open_run(r) for r in args.runs]
     b = runs[0].config.gym.boxes
