@@ -148,6 +148,10 @@ class Collector:
             except queue.Empty:
                 return out
 
+    def stats(self) -> dict[str, float]:
+        """For the log (the in-process gym has nothing of its own to add; :class:`Gatherers` has)."""
+        return {}
+
 
 def cpu_weights(policy: Policy) -> dict:
     """A copy of ``policy``'s weights (normalisers included) on the CPU, for a gym's copy of it."""

@@ -84,9 +84,6 @@ class GymWorker:
         self.collector.pull()
         return self.collector.drain(), self.collector.samples - before
 
-    def close(self) -> None:
-        self.gym.close()
-
 
 @dataclass
 class _Slot:
@@ -132,7 +129,7 @@ class Gatherers:
         self.restarts = 0
         self._sizes = [gym_cfg.characters // cfg.count + (1 if i < gym_cfg.characters % cfg.count else 0)
                        for i in range(cfg.count)]
-        self._shared = {"character": ray.put(character), "reference": ray.put(reference)}
+        self._character, self._reference = ray.put(character), ray.put(reference)  # sent once, to every actor
         self._gym_cfg = gym_cfg
         self._template = copy.deepcopy(policy).cpu().eval()
         self._zero = zero
@@ -148,7 +145,7 @@ class Gatherers:
         seed = self._seed * 1000 + 97 * generation + i + 1
         gym_cfg = dataclasses.replace(self._gym_cfg, characters=self._sizes[i], threads=self.cfg.threads,
                                       seed=seed)
-        actor = self._actor_cls.remote(self._shared["character"], self._shared["reference"], gym_cfg, self._template,
+        actor = self._actor_cls.remote(self._character, self._reference, gym_cfg, self._template,
                                        self._zero, seed=seed, **self._worker)
         return _Slot(actor, seed)
 
@@ -168,10 +165,6 @@ class Gatherers:
             for slot in self.slots:
                 if slot.pending is None:
                     self._submit(slot)
-
-    def allow(self, pulls: int = 1) -> None:
-        for _ in range(pulls):
-            self.feed()
 
     def update_policy(self, policy: Policy, version: int) -> None:
         """Put the learner's weights in the object store; each gatherer gets them with its next pull."""

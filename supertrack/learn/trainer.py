@@ -386,7 +386,7 @@ class Trainer:
             out["buffer/mean_age_it"], out["buffer/max_age_it"] = age
         if self.lags:
             out["gym/policy_lag_it"] = sum(self.lags) / len(self.lags)
-        out.update(getattr(self.collector, "stats", dict)())
+        out.update(self.collector.stats())
         out["memory/max_rss_mb"] = max_rss_mb()
         return out
 
