@@ -102,13 +102,14 @@ class Buffer:
         ages = (now - self.stamp[self.episode >= 0]).float()
         return float(ages.mean()), float(ages.max())
 
-    def sample(self, batch: int, window: int, newest: int | None = None) -> Window:
+    def sample(self, batch: int, window: int, newest: int | None = None,
+               generator: torch.Generator | None = None) -> Window:
         """``batch`` windows of ``window`` frames, starts uniform over the valid ones (those among the
-        ``newest`` frames written, if given)."""
+        ``newest`` frames written, if given), drawn with ``generator`` (the buffer's own by default)."""
         valid = torch.nonzero(self._valid_starts(window, newest)).flatten()
         if valid.numel() == 0:
             raise RuntimeError(f"no episode in the buffer holds a window of {window} frames yet")
-        starts = valid[torch.randint(valid.numel(), (batch,), generator=self.gen)]
+        starts = valid[torch.randint(valid.numel(), (batch,), generator=generator or self.gen)]
         rows = (starts[:, None] + torch.arange(window)) % self.capacity  # [N, W]
         sim, kin, target_rot, target_vel = self.layout.split(self.rows[rows])
         return Window(sim=BodyState.from_flat(sim), kin=BodyState.from_flat(kin), target_rot=target_rot,

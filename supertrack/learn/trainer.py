@@ -150,6 +150,9 @@ class Trainer:
         if self.state:
             self._restore(self.state)
         self.buffer = Buffer(cfg.buffer_frames, character.num_bodies, character.num_joints, seed=cfg.seed)
+        # The log's diagnostics draw their windows with a generator of their own: logging, which comes
+        # every log_every_s of wall-clock, must not change which windows the training steps see.
+        self.diag_gen = torch.Generator().manual_seed(cfg.seed + 2)
         self.snapshot_clock = checkpoint.SnapshotClock(cfg.snapshot_every_s, self.seconds_before)
         given = self.iteration or (cfg.init_from and "policy" in INIT_PARTS[cfg.init_parts])  # else: the zero policy
         steps = max(1, cfg.gym_steps_per_iteration)
@@ -376,7 +379,7 @@ class Trainer:
                "policy/step_factor": step_factor(self.pol_opt)}
         newest = max(4 * c.window, self.cfg.gym_steps_per_iteration * self.cfg.gym.characters * 4)
         if self.buffer.can_sample(c.window, newest=newest):
-            win = self.buffer.sample(c.batch, c.window, newest=newest).to(self.device)
+            win = self.buffer.sample(c.batch, c.window, newest=newest, generator=self.diag_gen).to(self.device)
             with torch.no_grad():  # eager: a no-grad call of the compiled frame would compile it again
                 terms, _ = world_model_loss(self.models.world_model, win, self.dt)
             out["world_model/fresh_pos"] = float(terms["pos"])

@@ -132,6 +132,23 @@ def test_resume_restores_weights_optimisers_loss_weights_and_iteration(character
         close(back)
 
 
+def test_logging_does_not_change_what_a_run_learns(character: Character, reference: Reference, tmp_path: Path):
+    """A run with an iteration budget (gym inline, as in the cpu preset) is reproducible to the bit, whether its
+    log (whose diagnostics sample the buffer) comes every iteration or never: the log draws with a generator of
+    its own, so the training steps see the same windows either way."""
+    nets = []
+    for every in (0.0, 1e9):
+        cfg = tiny_config()
+        cfg.log_every_s, cfg.gym.compile = every, False
+        tr = make_trainer(character, reference, tmp_path / f"log{every:g}", cfg=cfg)
+        tr.run(iterations=30)
+        nets.append((snapshot(tr.models.world_model), snapshot(tr.models.policy)))
+        rows = [json.loads(line) for line in (tmp_path / f"log{every:g}" / "metrics.jsonl").read_text().splitlines()]
+        assert len(rows) >= (25 if every == 0 else 1)  # every iteration logged, or only the last
+        assert "world_model/fresh_pos" in rows[-1]  # the diagnostics that sample the buffer ran
+    assert state_equal(nets[0], nets[1])
+
+
 def test_resume_without_a_checkpoint_is_an_error(character: Character, reference: Reference, tmp_path: Path):
     """resume=True on a folder without checkpoint.pt raises SupertrackError."""
     with pytest.raises(SupertrackError, match="no checkpoint"):
