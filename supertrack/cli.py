@@ -377,6 +377,21 @@ def cmd_render_world_model(args: argparse.Namespace) -> None:
     print(f"wrote {path}")
 
 
+def cmd_bench_identical(args: argparse.Namespace) -> None:
+    from supertrack.bench.identical import compare_runs
+
+    r = compare_runs(args.runs)
+    print(f"bench identical: {r['first']} (iteration {r['iteration']:,}, {r['samples']:,} samples) against", flush=True)
+    for a in r["against"]:
+        parts = ", ".join(f"{p} {'equal' if v['equal'] else 'differs'}"
+                          + (f" (largest difference {v['max_abs_diff']:.3g})" if not v["equal"] and "max_abs_diff" in v
+                             else "") for p, v in a["parts"].items())
+        print(f"  {a['run']} (iteration {a['iteration']:,}, {a['samples']:,} samples): "
+              f"{'IDENTICAL' if a['identical'] else 'DIFFERENT'}: {parts}")
+    if args.json:
+        _print_json(r)
+
+
 def cmd_bench_world_model(args: argparse.Namespace) -> None:
     from supertrack.bench.world_model import bench_world_model
     from supertrack.eval.run import open_run
@@ -932,6 +947,12 @@ def build_parser() -> argparse.ArgumentParser:
     bw.add_argument("--windows", type=int, default=512, help="rollout windows (default 512)")
     bw.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bw.set_defaults(fn=cmd_bench_world_model)
+
+    bi = bench.add_parser("identical", help="whether runs' checkpoints hold the same networks and optimiser states, "
+                                            "to the bit (a before/after of a change in minutes)")
+    bi.add_argument("runs", nargs="+", help="run folders (or checkpoint files); each is compared with the first")
+    bi.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bi.set_defaults(fn=cmd_bench_identical)
 
     bt = bench.add_parser("train-step", help="steps/s of a preset's world-model and policy steps, the gym's samples/s")
     bt.add_argument("--preset", default="paper", choices=["cpu", "paper"], help="training preset (default paper)")
