@@ -98,6 +98,7 @@ def bench_train_step(preset: str = "paper", data: str | None = None, steps: int 
                    "first_step_s": round(first["policy"], 3), "steps_per_s": round(1 / pol_s, 3)},
         "iterations_per_s": round(1 / (wm_s + pol_s), 3),  # a world-model step holds its `updates` batches
         "gym": {"threads": threads, "characters": gym_cfg.characters, "samples_per_s": round(gym_rate, 1)},
-        "compile": cfg.compile, "bf16": cfg.bf16, "steps": steps,
+        "compile": cfg.compile, "compile_scope": cfg.compile_scope, "compile_mode": cfg.compile_mode, "bf16": cfg.bf16,
+        "steps": steps,
         **machine_info(torch.get_num_threads()),
     }

@@ -31,7 +31,8 @@ class Collector:
     """Runs ``gym`` with a noisy copy of ``policy`` (``None``: the zero policy) until stopped."""
 
     def __init__(self, gym: Gym, policy: Policy | None, sigma: float, keep_fraction: float = 1.0,
-                 seed: int = 0, steps_per_pull: int = 4, throttled: bool = False, inline: bool = False):
+                 seed: int = 0, steps_per_pull: int = 4, throttled: bool = False, inline: bool = False,
+                 version: int = 0):
         self.gym = gym
         self.inline = inline  # pulls in the caller's thread (feed), no thread of its own (start is a no-op)
         self.sigma = sigma
@@ -42,7 +43,7 @@ class Collector:
         self.episodes: queue.Queue[tuple[Episode, bool]] = queue.Queue()  # (episode, kept)
         self.gen = torch.Generator().manual_seed(seed)
         self.samples = 0  # 60 Hz steps of one character, all of them
-        self.policy_version = 0
+        self.policy_version = version  # the learner iteration whose weights ``policy`` holds (resumed: its iteration)
         self._stop = threading.Event()
         # With ``throttled``, each gym pull waits for a credit from the learner (``allow``), which
         # fixes the ratio of gathered samples to training iterations and leaves the CPU to learning.

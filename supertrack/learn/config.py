@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,6 +108,12 @@ class TrainConfig:
     learner_threads: int = 1  # torch threads for the networks
     bf16: bool = False  # bfloat16 autocast for the networks on CPU
     compile: bool = True  # torch.compile the one-frame world-model and policy steps (~1 min to compile)
+    # What is compiled as one graph: "frame" (each frame of both rollouts, called once per frame) or
+    # "window" (each network's whole rollout, its noise drawn outside; fewer calls, longer compiles).
+    compile_scope: str = "frame"
+    # torch.compile's mode: "default", "reduce-overhead" (CUDA graphs on a GPU), "max-autotune",
+    # "max-autotune-no-cudagraphs". Neither setting is measured on a GPU yet: bench train-step A/Bs them.
+    compile_mode: str = "default"
     gym_steps_per_iteration: int = 4  # control steps the gym takes per training iteration (0: free-running)
     # The gym's steps in the learner's thread between updates (with learner_threads > 1 both phases
     # take every core in turn) instead of on a thread of their own beside the learner.
@@ -123,6 +130,11 @@ class TrainConfig:
     init_from: str = ""
     init_parts: str = "both"
     freeze: str = "none"
+
+
+def default_gym_threads(characters: int) -> int:
+    """Gym shards (threads) on this machine: one per core, no more than there are characters."""
+    return max(1, min(os.cpu_count() or 1, characters))
 
 
 def preset(name: str) -> TrainConfig:
@@ -152,7 +164,8 @@ def preset(name: str) -> TrainConfig:
     if name == "paper":
         return TrainConfig(
             preset="paper",
-            gym=GymConfig(characters=256, threads=1, compile=True),
+            # The gym on a thread of its own, its characters in a shard per core (the networks on the GPU).
+            gym=GymConfig(characters=256, threads=default_gym_threads(256), compile=True),
             world_model=WorldModelConfig(NetConfig(5, 1024), batch=2048, window=8, lr=1e-3),
             policy=PolicyConfig(NetConfig(5, 1024), batch=1024, window=32, lr=1e-4),
             learner_threads=1,

@@ -68,12 +68,12 @@ class GymWorker:
     ``zero``), stepped ``steps_per_pull`` control steps per :meth:`pull`."""
 
     def __init__(self, character: Character, reference: Reference, gym_cfg: GymConfig, policy: Policy, zero: bool,
-                 sigma: float, keep_fraction: float, seed: int, steps_per_pull: int):
+                 sigma: float, keep_fraction: float, seed: int, steps_per_pull: int, version: int = 0):
         torch.set_num_threads(1)  # the gym's tensors are small: torch's threads would only compete with MuJoCo's
         self.template = policy
         self.gym = Gym(character, reference, gym_cfg)
         self.collector = Collector(self.gym, None if zero else policy, sigma, keep_fraction, seed=seed,
-                                   steps_per_pull=steps_per_pull, inline=True)
+                                   steps_per_pull=steps_per_pull, inline=True, version=version)
 
     def pull(self, weights: dict | None, version: int) -> tuple[list[tuple[Episode, bool]], int]:
         """Load ``weights`` (of the learner's ``version``) if given, take one pull; the episodes that
@@ -104,7 +104,7 @@ class Gatherers:
 
     def __init__(self, character: Character, reference: Reference, gym_cfg: GymConfig, cfg: GathererConfig,
                  policy: Policy, zero: bool, sigma: float, keep_fraction: float = 1.0, seed: int = 0,
-                 steps_per_pull: int = 4, throttled: bool = False, progress=print):
+                 steps_per_pull: int = 4, throttled: bool = False, version: int = 0, progress=print):
         if cfg.count < 1:
             raise SupertrackError(f"gatherers.count={cfg.count}: 1 or more (0 runs the gym in-process)")
         if gym_cfg.characters < cfg.count:
@@ -125,7 +125,7 @@ class Gatherers:
         self.throttled = throttled
         self.inline = False
         self.samples = 0
-        self.policy_version = 0
+        self.policy_version = version  # of ``policy`` (a resumed run's: its iteration)
         self.restarts = 0
         self._sizes = [gym_cfg.characters // cfg.count + (1 if i < gym_cfg.characters % cfg.count else 0)
                        for i in range(cfg.count)]
@@ -133,7 +133,8 @@ class Gatherers:
         self._gym_cfg = gym_cfg
         self._template = copy.deepcopy(policy).cpu().eval()
         self._zero = zero
-        self._worker = {"sigma": sigma, "keep_fraction": keep_fraction, "steps_per_pull": steps_per_pull}
+        self._worker = {"sigma": sigma, "keep_fraction": keep_fraction, "steps_per_pull": steps_per_pull,
+                        "version": version}
         self._seed = seed
         self._weights = None  # the ObjectRef of the newest weights (None: none put yet)
         self._back: list[tuple[Episode, bool]] = []  # episodes of pulls taken in, not yet drained

@@ -164,22 +164,43 @@ def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma
     ``kin_targets(kin) -> (joint_rot, joint_vel)`` gives the kinematic joint rotations and
     velocities of the window's kinematic states. Returns the six local terms and the two offset
     regularisers (and ``dead`` with ``options.survival``). ``frame`` and ``track`` may be compiled
-    versions of :func:`policy_frame` and :func:`tracking_terms`.
+    versions of :func:`policy_frame` and :func:`tracking_terms`. The noise is drawn frame by frame.
     """
     opt = options or RolloutOptions()
+    k_rot, k_vel = kin_targets(win.kin)  # [N, W, J, 4], [N, W, J, 3]
+    return policy_rollout(policy, model, win, k_rot, k_vel, dt, sigma, None, frame, track, opt.window_grad_cap,
+                          opt.survival, opt.keep_offsets)
+
+
+def policy_noise(k_vel: Tensor, sigma: float) -> Tensor:
+    """The offsets' noise of a whole window at once, ``[W - 1, N, J, 3]`` for ``k_vel [N, W, J, 3]``
+    (frame ``i`` of the rollout takes ``[i]``): what a compiled window (:func:`policy_rollout`)
+    is given, drawn outside it."""
+    n, w = k_vel.shape[:2]
+    return sigma * torch.randn(w - 1, n, *k_vel.shape[2:], device=k_vel.device)
+
+
+def policy_rollout(policy: Policy, model: WorldModel, win: Window, k_rot: Tensor, k_vel: Tensor, dt: float,
+                   sigma: float, noise: Tensor | None = None, frame=policy_frame, track=tracking_terms,
+                   window_grad_cap: float = 0.0, survival: bool = False,
+                   keep_offsets: list | None = None) -> dict[str, Tensor]:
+    """The window of :func:`policy_loss` given its kinematic targets (``k_rot [N, W, J, 4]``, ``k_vel
+    [N, W, J, 3]``) and, optionally, its noise (``[W - 1, N, J, 3]``, :func:`policy_noise`; None:
+    ``sigma`` x a fresh draw each frame). With the noise given it is one pure function of its
+    tensors, which ``torch.compile`` can take whole (``compile_scope=window``)."""
     kin = win.kin
     w = kin.pos.shape[1]
-    k_rot, k_vel = kin_targets(kin)  # [N, W, J, 4], [N, W, J, 3]
     x = win.sim[:, 0]
     preds, offsets = [], []
     for i in range(w - 1):
-        if opt.window_grad_cap > 0 and i > 0:
-            x = x.map(lambda t: cap_window_grads(t, opt.window_grad_cap))
-        noise = sigma * torch.randn(*k_vel.shape[:1], *k_vel.shape[2:], device=k_vel.device)
-        x, o = frame(policy, model, x, kin[:, i + 1], k_rot[:, i + 1], k_vel[:, i + 1], noise, dt)
-        if opt.keep_offsets is not None and o.requires_grad:
+        if window_grad_cap > 0 and i > 0:
+            x = x.map(lambda t: cap_window_grads(t, window_grad_cap))
+        n_i = sigma * torch.randn(*k_vel.shape[:1], *k_vel.shape[2:], device=k_vel.device) if noise is None \
+            else noise[i]
+        x, o = frame(policy, model, x, kin[:, i + 1], k_rot[:, i + 1], k_vel[:, i + 1], n_i, dt)
+        if keep_offsets is not None and o.requires_grad:
             o.retain_grad()
-            opt.keep_offsets.append(o)
+            keep_offsets.append(o)
         preds.append(x)
         offsets.append(o)
     pred = BodyState.stack(preds, dim=1)
@@ -189,7 +210,7 @@ def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma
         "lreg": (o * o).sum(-1).mean(),
         "sreg": o.abs().sum(-1).mean(),
     }
-    if opt.survival:
+    if survival:
         terms["dead"] = 1.0 - torch.cumprod(soft_alive(pred, kin[:, 1:]), dim=1).mean()
     return terms
 

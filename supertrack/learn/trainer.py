@@ -32,7 +32,9 @@ from supertrack.learn.losses import (
     RolloutOptions,
     policy_frame,
     policy_loss,
+    policy_noise,
     policy_reference_terms,
+    policy_rollout,
     regulariser_reference,
     tracking_terms,
     window_grad_norms,
@@ -76,6 +78,8 @@ def empty_stats(character: Character) -> FeatureStats:
 
 INIT_PARTS = {"both": ("world_model", "policy"), "world_model": ("world_model",), "policy": ("policy",)}
 FREEZE = ("none", "policy-body")
+COMPILE_SCOPES = ("frame", "window")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 def check_config(cfg: TrainConfig) -> None:
@@ -95,6 +99,10 @@ def check_config(cfg: TrainConfig) -> None:
         raise SupertrackError(f"init_parts={cfg.init_parts!r}: one of {list(INIT_PARTS)}")
     if cfg.freeze not in FREEZE:
         raise SupertrackError(f"freeze={cfg.freeze!r}: one of {list(FREEZE)}")
+    if cfg.compile_scope not in COMPILE_SCOPES:
+        raise SupertrackError(f"compile_scope={cfg.compile_scope!r}: one of {list(COMPILE_SCOPES)}")
+    if cfg.compile_mode not in COMPILE_MODES:
+        raise SupertrackError(f"compile_mode={cfg.compile_mode!r}: one of {list(COMPILE_MODES)}")
     g = cfg.gatherers
     if g.count < 0 or g.threads < 1 or g.cpus <= 0 or g.max_failures < 1:
         raise SupertrackError(f"gatherers: count >= 0, threads >= 1, cpus > 0 and max_failures >= 1 (got count "
@@ -141,10 +149,17 @@ class Trainer:
         self.wm_weights, self.pol_weights = LossWeights(), LossWeights()
         self.loss_scale = asdict(cfg.loss_scale)  # per-term multipliers, read once (not per step)
         # torch.compile of the one-frame steps removes most of eager PyTorch's per-op overhead; of the
-        # window-level loss terms, the passes over the whole window.
-        compiled = (lambda f: torch.compile(f, dynamic=False)) if cfg.compile else (lambda f: f)
-        self.wm_frame, self.wm_terms = compiled(world_model_frame), compiled(world_terms)
-        self.pol_frame, self.pol_track = compiled(policy_frame), compiled(tracking_terms)
+        # window-level loss terms, the passes over the whole window. compile_scope=window compiles each
+        # network's whole rollout instead (one graph a step: what CUDA graphs need to pay off).
+        mode = None if cfg.compile_mode == "default" else cfg.compile_mode
+        compiled = (lambda f: torch.compile(f, dynamic=False, mode=mode)) if cfg.compile else (lambda f: f)
+        self.window_scope = cfg.compile_scope == "window"
+        per_frame = (lambda f: f) if self.window_scope else compiled
+        self.wm_frame, self.wm_terms = per_frame(world_model_frame), per_frame(world_terms)
+        self.pol_frame, self.pol_track = per_frame(policy_frame), per_frame(tracking_terms)
+        self.wm_loss = compiled(world_model_loss) if self.window_scope else world_model_loss
+        self.pol_rollout = compiled(policy_rollout) if self.window_scope else policy_rollout
+        self.cuda_graphs = cfg.compile and mode == "reduce-overhead" and self.device.type == "cuda"
         self.iteration, self.samples_before, self.seconds_before = 0, 0, 0.0
         self.bad_steps = 0
         if self.state:
@@ -162,12 +177,12 @@ class Trainer:
             self.gym = None
             self.collector = Gatherers(character, reference, cfg.gym, cfg.gatherers, self.models.policy, not given,
                                        cfg.policy.sigma, cfg.keep_fraction, seed=cfg.seed + 1, steps_per_pull=steps,
-                                       progress=progress)
+                                       version=self.iteration, progress=progress)
         else:
             self.gym = Gym(character, reference, cfg.gym)
             self.collector = Collector(self.gym, self.models.policy if given else None, cfg.policy.sigma,
                                        cfg.keep_fraction, seed=cfg.seed + 1, steps_per_pull=steps,
-                                       inline=cfg.gym_inline)
+                                       inline=cfg.gym_inline, version=self.iteration)
         self.lags: deque[int] = deque(maxlen=200)  # learner updates since the policy of each new episode's end
         self.recent_lengths: deque[int] = deque(maxlen=200)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -280,6 +295,12 @@ class Trainer:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def _new_graph_step(self) -> None:
+        """With CUDA graphs (compile_mode=reduce-overhead on a GPU), tell them a new step begins, so
+        that the last step's graph outputs may be overwritten."""
+        if self.cuda_graphs:
+            torch.compiler.cudagraph_mark_step_begin()
+
     @staticmethod
     def _calibrate(weights: LossWeights, reference: dict, extra: dict | None = None) -> None:
         """Set the weights once, from reference terms (never from a non-finite batch: NaN weights
@@ -308,8 +329,9 @@ class Trainer:
             calibrating = not self.wm_weights.calibrated  # the references are computed once, not every step
             if calibrating and self.cfg.loss_weights == "reference":
                 self._calibrate(self.wm_weights, world_model_reference_terms(win, self.dt))
+            self._new_graph_step()
             with self._autocast():
-                terms, _ = world_model_loss(self.models.world_model, win, self.dt, self.wm_frame, self.wm_terms)
+                terms, _ = self.wm_loss(self.models.world_model, win, self.dt, self.wm_frame, self.wm_terms)
             if calibrating and self.cfg.loss_weights == "first_batch":
                 self._calibrate(self.wm_weights, {k: v.detach() for k, v in terms.items()})
             norm = self._apply(self.wm_opt, self.models.world_model.net.parameters(), self.wm_weights, terms, 0.0)
@@ -345,10 +367,17 @@ class Trainer:
         options = RolloutOptions(c.window_grad_cap, c.survival_weight > 0, kept)
         wm.requires_grad_(False)
         try:
+            self._new_graph_step()
             with self._autocast():
-                terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
-                                    lambda kin: joint_targets(self.character, kin), self.pol_frame, options,
-                                    self.pol_track)
+                if self.window_scope:  # one compiled graph; no per-window gradient norms (they need retain_grad)
+                    k_rot, k_vel = joint_targets(self.character, win.kin)
+                    terms = self.pol_rollout(self.models.policy, wm, win, k_rot, k_vel, self.dt, c.sigma,
+                                             policy_noise(k_vel, c.sigma), policy_frame, tracking_terms,
+                                             c.window_grad_cap, c.survival_weight > 0)
+                else:
+                    terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
+                                        lambda kin: joint_targets(self.character, kin), self.pol_frame, options,
+                                        self.pol_track)
             if calibrating and self.cfg.loss_weights == "first_batch":
                 first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS + DRIFT_TERMS}
                 self._calibrate(self.pol_weights, {**first, **regulariser_reference(c.sigma)},

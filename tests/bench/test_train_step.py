@@ -22,6 +22,7 @@ def test_it_times_both_steps_and_the_gym_without_data(monkeypatch: pytest.Monkey
         assert r[part]["steps_per_s"] > 0 and r[part]["first_step_s"] > 0 and r[part]["net"] == "3 x 32"
     assert r["iterations_per_s"] < min(r["world_model"]["steps_per_s"], r["policy"]["steps_per_s"])
     assert r["gym"]["samples_per_s"] > 0 and r["gym"]["characters"] == 8 and r["gym"]["threads"] == 1
+    assert (r["compile"], r["compile_scope"], r["compile_mode"]) == (False, "frame", "default")
     assert r["cpu"] and json.dumps(r)
 
 

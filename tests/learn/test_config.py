@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -20,6 +21,8 @@ def test_presets_carry_their_names_and_sizes():
     assert (paper.world_model.window, paper.policy.window) == (8, 32)
     assert (paper.world_model.lr, paper.policy.lr) == (1e-3, 1e-4)
     assert paper.gym.characters == 256 and paper.policy.sigma == 0.1
+    assert paper.gym.threads == min(os.cpu_count() or 1, 256) and not paper.gym_inline  # a shard a core
+    assert cpu.gym.threads == 1 and cpu.gym_inline  # the 2-core layout the cpu preset was measured with
     assert cpu.world_model.window == 8 and cpu.policy.window == 32
     assert (cpu.world_model.lr, cpu.policy.lr) == (3e-3, 3e-4)  # README "Presets": 3x the paper's each
 

@@ -18,7 +18,9 @@ from supertrack.learn.losses import (
     RolloutOptions,
     cap_window_grads,
     policy_loss,
+    policy_noise,
     policy_reference_terms,
+    policy_rollout,
     regulariser_reference,
     soft_alive,
     tracking_terms,
@@ -111,6 +113,30 @@ def test_policy_loss_terms_and_gradients_stop_at_the_frozen_world_model():
     terms = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets)
     terms["lpos"].backward()
     assert float(pol.net[0].weight.grad.abs().sum()) > 0
+
+
+def test_policy_rollout_with_the_noise_drawn_first_is_the_loss_with_it_drawn_each_frame():
+    """policy_rollout given policy_noise's whole-window draw takes the same noise, frame for frame, as
+    policy_loss drawing it frame by frame from the same seed: the same terms to the bit. policy_noise is
+    [W - 1, N, J, 3] at sigma's scale."""
+    torch.manual_seed(0)
+    wm = world_model(None).requires_grad_(False)
+    pol = Policy(B, J, NetConfig(2, 32), Normalizer.empty(16 * B + 3), torch.tensor([[1.0, 0, 0]] * J),
+                 torch.zeros(J, dtype=torch.bool))
+    win = constant_velocity_window()
+    n, w = win.kin.pos.shape[:2]
+    torch.manual_seed(1)
+    per_frame = policy_loss(pol, wm, win, DT, 0.1, identity_targets)
+    k_rot, k_vel = identity_targets(win.kin)
+    torch.manual_seed(1)
+    frames = [0.1 * torch.randn(n, J, 3) for _ in range(w - 1)]  # what policy_loss drew, in its order
+    torch.manual_seed(1)
+    noise = policy_noise(k_vel, 0.1)
+    assert noise.shape == (w - 1, n, J, 3)
+    assert float(noise.std()) == pytest.approx(0.1, rel=0.3)
+    whole = policy_rollout(pol, wm, win, k_rot, k_vel, DT, 0.1, torch.stack(frames))
+    assert whole.keys() == per_frame.keys()
+    assert all(torch.equal(whole[k], per_frame[k]) for k in whole)
 
 
 def test_loss_weights_calibrate_terms_to_one_and_regularisers_to_a_hundredth():

@@ -105,7 +105,7 @@ def test_world_model_and_policy_losses_fall(character: Character, reference: Ref
 def test_resume_restores_weights_optimisers_loss_weights_and_iteration(character: Character, reference: Reference,
                                                                        tmp_path: Path):
     """A Trainer built with resume=True holds exactly the saved networks, optimiser states, loss weights and
-    iteration, and its gym starts with the trained policy."""
+    iteration, and its gym starts with the trained policy (its version the resumed iteration)."""
     tr = make_trainer(character, reference, tmp_path)
     try:
         fill(tr, 300)
@@ -124,6 +124,7 @@ def test_resume_restores_weights_optimisers_loss_weights_and_iteration(character
         assert back.wm_weights.calibrated and set(back.wm_weights.weights) == {"pos", "vel", "rot", "ang"}
         assert back.collector.policy is not None
         assert state_equal(back.collector.policy.state_dict(), tr.models.policy.state_dict())
+        assert back.collector.policy_version == 3  # its episodes' lag counts from the resumed policy, not from 0
         # And it trains on from there.
         fill(back, 300)
         train(back, 1)
@@ -147,6 +148,60 @@ def test_logging_does_not_change_what_a_run_learns(character: Character, referen
         assert len(rows) >= (25 if every == 0 else 1)  # every iteration logged, or only the last
         assert "world_model/fresh_pos" in rows[-1]  # the diagnostics that sample the buffer ran
     assert state_equal(nets[0], nets[1])
+
+
+def test_window_scope_compiles_each_rollout_whole_to_the_eager_losses(character: Character, reference: Reference,
+                                                                     tmp_path: Path):
+    """compile_scope=window: the trainer's world-model loss and policy rollout are each one compiled function
+    that gives the eager functions' terms and gradients (to float rounding) on the same window and noise,
+    and its training steps run; compile_mode is passed to torch.compile (checked by name)."""
+    from supertrack.character.reference import joint_targets
+    from supertrack.learn.losses import policy_frame, policy_noise, policy_rollout, tracking_terms, world_model_loss
+
+    cfg = tiny_config()
+    cfg.compile, cfg.compile_scope, cfg.gym.compile = True, "window", False
+    cfg.policy.window = cfg.world_model.window = 3  # short windows: each compiles unrolled, forward and backward
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        assert tr.window_scope and tr.wm_loss is not world_model_loss and tr.pol_rollout is not policy_rollout
+        fill(tr)
+        wm, pol = tr.models.world_model, tr.models.policy
+        win = tr.buffer.sample(16, cfg.world_model.window)
+        grads = []
+        for loss in (tr.wm_loss, world_model_loss):
+            wm.zero_grad(set_to_none=True)
+            terms, _ = loss(wm, win, tr.dt)
+            sum(terms.values()).backward()
+            grads.append((terms, [p.grad.clone() for p in wm.parameters()]))
+        (compiled, g_c), (eager, g_e) = grads
+        assert all(torch.allclose(compiled[k], eager[k], rtol=1e-4, atol=1e-6) for k in eager)
+        assert all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g_c, g_e, strict=True))
+        win = tr.buffer.sample(8, cfg.policy.window)
+        k_rot, k_vel = joint_targets(character, win.kin)
+        noise = policy_noise(k_vel, cfg.policy.sigma)
+        wm.requires_grad_(False)
+        grads = []
+        for rollout in (tr.pol_rollout, policy_rollout):
+            pol.zero_grad(set_to_none=True)
+            terms = rollout(pol, wm, win, k_rot, k_vel, tr.dt, cfg.policy.sigma, noise, policy_frame, tracking_terms)
+            sum(terms.values()).backward()
+            grads.append((terms, [p.grad.clone() for p in pol.parameters() if p.grad is not None]))
+        wm.requires_grad_(True)
+        (compiled, g_c), (eager, g_e) = grads
+        assert compiled.keys() == eager.keys()
+        assert all(torch.allclose(compiled[k], eager[k], rtol=1e-4, atol=1e-6) for k in eager)
+        assert len(g_c) == len(g_e) > 0
+        assert all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g_c, g_e, strict=True))
+        rows = train(tr, 2)
+        assert all(math.isfinite(v) for row in rows for v in row.values())
+    finally:
+        close(tr)
+    for bad, message in ((("compile_scope", "graph"), "compile_scope='graph': one of"),
+                         (("compile_mode", "fast"), "compile_mode='fast': one of")):
+        cfg = tiny_config()
+        setattr(cfg, *bad)
+        with pytest.raises(SupertrackError, match=message):
+            make_trainer(character, reference, tmp_path / "bad", cfg=cfg)
 
 
 def test_resume_without_a_checkpoint_is_an_error(character: Character, reference: Reference, tmp_path: Path):
