@@ -29,9 +29,7 @@ from supertrack.learn.losses import (
     DRIFT_TERMS,
     POLICY_TERMS,
     LossWeights,
-    RolloutOptions,
     policy_frame,
-    policy_loss,
     policy_noise,
     policy_reference_terms,
     policy_rollout,
@@ -363,21 +361,16 @@ class Trainer:
                             {"dead": c.survival_weight})
         factor = self.policy_lr_factor()
         self.pol_opt.set_lr(c.lr * factor)
-        kept: list = []
-        options = RolloutOptions(c.window_grad_cap, c.survival_weight > 0, kept)
+        kept: list = []  # each frame's offsets, for the per-window gradient norms (frame scope only: retain_grad)
         wm.requires_grad_(False)
         try:
             self._new_graph_step()
             with self._autocast():
-                if self.window_scope:  # one compiled graph; no per-window gradient norms (they need retain_grad)
-                    k_rot, k_vel = joint_targets(self.character, win.kin)
-                    terms = self.pol_rollout(self.models.policy, wm, win, k_rot, k_vel, self.dt, c.sigma,
-                                             policy_noise(k_vel, c.sigma), policy_frame, tracking_terms,
-                                             c.window_grad_cap, c.survival_weight > 0)
-                else:
-                    terms = policy_loss(self.models.policy, wm, win, self.dt, c.sigma,
-                                        lambda kin: joint_targets(self.character, kin), self.pol_frame, options,
-                                        self.pol_track)
+                k_rot, k_vel = joint_targets(self.character, win.kin)
+                noise = policy_noise(k_vel, c.sigma) if self.window_scope else None  # a compiled window takes it whole
+                terms = self.pol_rollout(self.models.policy, wm, win, k_rot, k_vel, self.dt, c.sigma, noise,
+                                         self.pol_frame, self.pol_track, c.window_grad_cap, c.survival_weight > 0,
+                                         None if self.window_scope else kept)
             if calibrating and self.cfg.loss_weights == "first_batch":
                 first = {k: v.detach() for k, v in terms.items() if k in POLICY_TERMS + DRIFT_TERMS}
                 self._calibrate(self.pol_weights, {**first, **regulariser_reference(c.sigma)},
