@@ -335,9 +335,15 @@ def cmd_view(args: argparse.Namespace) -> None:
     _setup_threads(1)
     if args.control and (args.data or args.clip):
         raise SupertrackError("--control steers a motion-matching controller on its database: no --data or --clip")
-    run = open_run(args.run, args.control or args.data, getattr(args, "checkpoint", None))
+    run = open_run(args.run, args.control or args.data, getattr(args, "checkpoint", None), world=_world_changes(args))
     if run.data_note:
         print(f"note: {run.data_note}", flush=True)
+    terrain, boxes = run.config.gym.terrain, run.config.gym.boxes
+    if terrain.kind != "flat":
+        print(f"view: on {terrain.kind} ground, amplitude {terrain.amplitude:g} m, seed {terrain.seed}", flush=True)
+    if boxes.mass > 0:
+        print(f"view: {boxes.mass:g} kg boxes, one every {boxes.every_s:g} s (the page throws one now, or stops "
+              "the clock)", flush=True)
     if args.control:
         from supertrack.control.live import SteeredCharacter
         from supertrack.control.matcher import MotionMatcher
@@ -934,6 +940,7 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--joints", default=None, help="with --control: HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT "
                                                    "(default LaFAN1's)")
     vw.add_argument("--search-every", type=int, default=10, help="with --control: frames between searches (default 10)")
+    _add_world_args(vw, "the run's own")
     vw.set_defaults(fn=cmd_view)
 
     rw = sub.add_parser("render-world-model", help="the world model's open-loop prediction beside the simulation")

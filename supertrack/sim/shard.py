@@ -28,6 +28,7 @@ from torch import Tensor
 from supertrack.character.character import Character
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
+from supertrack.errors import SupertrackError
 from supertrack.sim.boxes import throw, throw_angles, with_boxes
 from supertrack.sim.step import START_POOL, Ends, GymConfig, Placement, Policy, StepMaths, Targets, zero_policy
 from supertrack.sim.terrain import with_terrain
@@ -164,6 +165,8 @@ class GymShard:
         self.state[:, 1 : 1 + base.nq] = base.qpos0  # boxes parked where the model puts them
         self._box_clock = 0  # control steps so far: a box is thrown every boxes.every_s seconds of it
         self._box_every = max(1, int(round(config.boxes.every_s * reference.fps))) if boxes else 0
+        self._boxes_thrown = 0  # throws so far, on the clock or not: the next is box (this % count)
+        self.boxes_on_clock = True  # throw on the clock (the viewer can turn it off and throw by hand)
         self._box_gen = torch.Generator().manual_seed(seed + 7919)  # throw directions: starts stay as without
         self._out = np.zeros((n, self.cfg.substeps, self.nstate))
         self._sensor = np.zeros((n, self.cfg.substeps, 0))
@@ -273,6 +276,12 @@ class GymShard:
         nq, nv, at = self.layout.nq, self.layout.nv, self._qvel_at
         return torch.from_numpy(self.state[:, 1 : 1 + nq]), torch.from_numpy(self.state[:, at : at + nv])
 
+    def boxes(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Character ``i``'s boxes: positions ``[K, 3]`` and rotations ``[K, 4]`` (w-x-y-z), world
+        (``K`` = :attr:`box_count`; parked ones 10 m below the ground)."""
+        q = self.state[i, 1 + self.layout.nq : self._qvel_at].reshape(self.box_count, 7)
+        return q[:, :3].copy(), q[:, 3:].copy()
+
     def qpos(self, i: int) -> np.ndarray:
         """A copy of character ``i``'s whole ``qpos``: its own coordinates, then its boxes' (if any)."""
         return self.state[i, 1 : self._qvel_at].copy()
@@ -323,14 +332,26 @@ class GymShard:
         return self.sim
 
     def _throw_boxes(self) -> None:
-        """Every ``boxes.every_s`` seconds of the shard's clock, throw the next of each character's boxes
-        (:func:`~supertrack.sim.boxes.throw`) from a random horizontal direction at its chest (halfway
-        between root and head), aimed where the chest will be on arrival at its current root velocity."""
+        """Every ``boxes.every_s`` seconds of the shard's clock, :meth:`throw_box` (unless
+        ``boxes_on_clock`` is off)."""
         self._box_clock += 1
-        if self._box_clock % self._box_every:
-            return
+        if self._box_clock % self._box_every == 0 and self.boxes_on_clock:
+            self.throw_box()
+
+    @property
+    def box_count(self) -> int:
+        """Boxes in each character's model (0: none, ``boxes.mass`` is 0)."""
+        return self.cfg.boxes.count if self._box_every else 0
+
+    def throw_box(self) -> None:
+        """Throw the next of each character's boxes (the oldest) now (:func:`~supertrack.sim.boxes.throw`):
+        from a random horizontal direction at its chest (halfway between root and head), aimed where the
+        chest will be on arrival at its current root velocity."""
+        if not self.box_count:
+            raise SupertrackError("no boxes to throw: the gym's boxes.mass is 0 (give --boxes KG)")
         cfg, sim, n = self.cfg.boxes, self.sim, len(self.models)
-        k = (self._box_clock // self._box_every - 1) % cfg.count  # which box: the oldest
+        k = self._boxes_thrown % cfg.count
+        self._boxes_thrown += 1
         chest = 0.5 * (sim.pos[:, 0] + sim.pos[:, self.character.head]).double()  # [N, 3]
         aim = chest + cfg.flight_s * sim.vel[:, 0].double()
         start, vel = throw(aim, throw_angles(n, self._box_gen), cfg)

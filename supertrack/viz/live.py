@@ -139,6 +139,19 @@ class LiveCharacter:
             return None
         return self._predicted.pos[0].double().numpy(), self._predicted.rot[0].double().numpy()
 
+    @property
+    def box_count(self) -> int:
+        """Boxes in the character's model (0: the run's gym has none; ``view --boxes KG`` adds them)."""
+        return self.shard.box_count
+
+    def throw_box(self) -> None:
+        """Throw the next box at the character now (the gym's throw: 2 m away, at its chest)."""
+        self.shard.throw_box()
+
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The boxes: positions ``[K, 3]`` and rotations ``[K, 4]`` (w-x-y-z), world."""
+        return self.shard.boxes(0)
+
     def bodies(self) -> tuple[np.ndarray, np.ndarray]:
         """The simulated character's bodies: positions ``[B, 3]`` and rotations ``[B, 4]`` (w-x-y-z), world."""
         s = self.shard.sim

@@ -11,6 +11,10 @@ open page at once. It needs no display: over SSH, forward the port
 
 With a :class:`~supertrack.control.live.SteeredCharacter` (``view --control``), the panel also
 steers its motion-matching controller: buttons, and viser's hotkeys W A S D (shift runs) and X.
+
+On rough ground (a run trained there, or ``view --terrain rough``) the heightfield is drawn as the
+simulation has it; with boxes (``view --boxes KG``) the panel throws one now or turns the gym's
+throw every ``--box-every`` seconds on and off, and the boxes are drawn in flight.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import time
 import numpy as np
 import torch
 
+from supertrack.sim.terrain import TerrainConfig, make_heights
 from supertrack.viz.live import GeomShape, LiveCharacter, character_shapes
 
 GHOST_RGB = (77, 128, 255)
@@ -29,6 +34,9 @@ PREDICTION_RGB = (255, 140, 26)
 STEER_MOVES = ("forward", "left", "back", "right", "stop")
 STEER_KEYS = {"W": "forward", "A": "left", "S": "back", "D": "right", "X": "stop"}
 PREDICTION_FRAMES = 32  # each open-loop prediction of the world model, as Fig. 1 and the policy's window
+TERRAIN_RGB = (190, 190, 180)
+BOX_RGB = (230, 77, 51)  # the boxes' colour in the model (with_boxes)
+TERRAIN_TILES = 3  # copies of the heightfield drawn along each side (the simulation's repeat on)
 
 
 def shape_mesh(shape: GeomShape) -> tuple[np.ndarray, np.ndarray]:
@@ -51,6 +59,23 @@ def shape_mesh(shape: GeomShape) -> tuple[np.ndarray, np.ndarray]:
     else:
         raise ValueError(f"the viewer cannot draw a {shape.kind} geom")
     return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32)
+
+
+def terrain_mesh(cfg: TerrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices [S*S, 3], faces [F, 3])`` of rough ground's heightfield centred on the origin, split
+    into triangles as MuJoCo splits it (see :func:`~supertrack.sim.terrain.height_at`): the ground the
+    simulation has, to draw. Copies of it every ``(S - 1) * cell`` metres continue it."""
+    heights = make_heights(cfg)
+    rows, cols = heights.shape
+    x = (np.arange(cols) - (cols - 1) / 2) * cfg.cell
+    y = (np.arange(rows) - (rows - 1) / 2) * cfg.cell
+    gx, gy = np.meshgrid(x, y)  # [rows, cols]: x along the columns, y along the rows
+    vertices = np.stack((gx, gy, heights), axis=-1).reshape(-1, 3).astype(np.float32)
+    at = np.arange(rows * cols).reshape(rows, cols)
+    a, b, c, d = at[:-1, :-1], at[:-1, 1:], at[1:, :-1], at[1:, 1:]  # (r, c), (r, c+1), (r+1, c), (r+1, c+1)
+    faces = np.concatenate((np.stack((a, b, d), -1).reshape(-1, 3),  # u >= v, counter-clockwise from above
+                            np.stack((a, d, c), -1).reshape(-1, 3)))  # u < v
+    return vertices, faces.astype(np.uint32)
 
 
 class Viewer:
@@ -76,7 +101,22 @@ class Viewer:
         self._lock = threading.Lock()  # the character is stepped and restarted under it
         scene = self.server.scene
         scene.set_up_direction("+z")
-        scene.add_grid("/floor", width=40.0, height=40.0, plane="xy", cell_size=0.5, section_size=2.0)
+        terrain = live.run.config.gym.terrain
+        if terrain.kind == "flat":
+            self.floor = scene.add_grid("/floor", width=40.0, height=40.0, plane="xy", cell_size=0.5,
+                                        section_size=2.0)
+        else:
+            vertices, faces = terrain_mesh(terrain)
+            step = float(vertices[:, 0].max() - vertices[:, 0].min())  # the field's period
+            side = min(TERRAIN_TILES, terrain.tiles) // 2
+            at = [(i * step, j * step, 0.0) for i in range(-side, side + 1) for j in range(-side, side + 1)]
+            self.floor = scene.add_batched_meshes_simple(
+                "/floor", vertices, faces, batched_wxyzs=[(1.0, 0.0, 0.0, 0.0)] * len(at), batched_positions=at,
+                batched_colors=TERRAIN_RGB, lod="off", cast_shadow=False)
+        self.box_frames = []
+        for k in range(live.box_count):
+            size = live.run.config.gym.boxes.size
+            self.box_frames.append(scene.add_box(f"/boxes/box{k}", color=BOX_RGB, dimensions=(size, size, size)))
         shapes = character_shapes(live.run.character.mjcf)
         nbodies = live.run.character.num_bodies
         puppets = ("sim", "ghost", "prediction") if live.can_predict else ("sim", "ghost")
@@ -91,6 +131,8 @@ class Viewer:
                 scene.add_mesh_simple(f"/{who}/b{shape.body}/g{k}", vertices, faces, color=rgb, opacity=GHOST_OPACITY,
                                       position=shape.pos, wxyz=shape.quat, cast_shadow=False)
         self._gui()
+        if live.box_count:
+            self._boxes_gui()
         if hasattr(live, "steer"):
             self._steering_gui()
         self._show()
@@ -150,6 +192,25 @@ class Viewer:
             for f in self.frames.get("prediction", []):
                 f.visible = predict.value
 
+    # -- boxes (paper §5.1.7) ------------------------------------------------------------------
+    def _boxes_gui(self) -> None:
+        gui, live, boxes = self.server.gui, self.live, self.live.run.config.gym.boxes
+        throw = gui.add_button(f"throw a box ({boxes.mass:g} kg)")
+        clock = gui.add_checkbox(f"throw one every {boxes.every_s:g} s", initial_value=live.shard.boxes_on_clock)
+
+        @throw.on_click
+        def _(_event) -> None:
+            self.throw_box()
+
+        @clock.on_update
+        def _(_event) -> None:
+            live.shard.boxes_on_clock = clock.value
+
+    def throw_box(self) -> None:
+        """Throw the next box at the character (as the gym does) before its next step."""
+        with self._lock:
+            self.live.throw_box()
+
     # -- steering (a SteeredCharacter: the motion-matching controller) --------------------------
     def _steering_gui(self) -> None:
         """Buttons and keys that point the controller's stick, as seen from the camera: W A S D (shift
@@ -200,9 +261,13 @@ class Viewer:
                     f"fall{'s' if live.falls != 1 else ''}; step {self.steps}, {self.steps_per_s:.0f} a second")
             if hasattr(live, "steer"):
                 text += f"; heading {live.desired_heading:.0f} deg, {self.last_move}"
+            boxes = live.boxes() if self.box_frames else None
         with self.server.atomic():
             for who, (pos, rot) in poses.items():
                 for f, p, q in zip(self.frames[who], pos, rot, strict=True):
+                    f.position, f.wxyz = p, q
+            if boxes is not None:
+                for f, p, q in zip(self.box_frames, *boxes, strict=True):
                     f.position, f.wxyz = p, q
             self.clock.content = text
         if self.follow:

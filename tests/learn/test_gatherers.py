@@ -35,14 +35,14 @@ def local_ray():
     ray.shutdown()
 
 
-def make_gatherers(character, reference, messages: list[str], count: int = 2, **gym_changes):
+def make_gatherers(character, reference, messages: list[str], count: int = 2, version: int = 0, **gym_changes):
     from supertrack.learn.gatherers import Gatherers
 
     cfg = tiny_config()
     gym_cfg = dataclasses.replace(cfg.gym, compile=False, **gym_changes)  # compiling would take each actor minutes
     policy = build_models(cfg, character, empty_stats(character)).policy
     return Gatherers(character, reference, gym_cfg, GathererConfig(count=count), policy, zero=True, sigma=0.1,
-                     seed=3, steps_per_pull=4, throttled=True, progress=messages.append), policy
+                     seed=3, steps_per_pull=4, throttled=True, version=version, progress=messages.append), policy
 
 
 def gather(g, episodes: int, timeout_s: float = 120.0) -> list:
@@ -95,9 +95,9 @@ def test_two_gatherers_fill_the_buffer_with_in_process_episodes(local_ray, chara
 def test_a_killed_gatherer_is_replaced_and_gathering_goes_on(local_ray, character: Character,
                                                              reference: Reference):
     messages: list[str] = []
-    g, _ = make_gatherers(character, reference, messages)
+    g, _ = make_gatherers(character, reference, messages, version=5)  # as a run resumed at iteration 5 starts them
     try:
-        gather(g.start(), 2)
+        got = gather(g.start(), 2)
         dead = g.slots[0].actor
         ray.kill(dead, no_restart=True)
         t0 = time.time()
@@ -108,12 +108,14 @@ def test_a_killed_gatherer_is_replaced_and_gathering_goes_on(local_ray, characte
         assert g.restarts == 1 and g.slots[0].actor is not dead
         assert any("gatherer 0 died" in m and "replaced" in m for m in messages), messages
         before = [s.returned for s in g.slots]
-        gather(g, 4)
+        got += gather(g, 4)
         t0 = time.time()
         while g.slots[0].returned == 0:
             assert time.time() - t0 < 120
-            gather(g, 1)
+            got += gather(g, 1)
         assert g.slots[1].returned > before[1] and g.slots[0].returned > 0
+        # No new weights came: every episode, the replacement's too, is of the version they started at.
+        assert {e.policy_version for e, _ in got} == {5}
     finally:
         g.stop()
 

@@ -122,3 +122,58 @@ def test_the_world_model_predicts_open_loop_beside_the_simulation(run: Run):
     assert live.predicted() is None
     run.models.world_model = None
     assert not LiveCharacter(run).can_predict
+
+
+def test_the_drawn_ground_is_the_simulations_heightfield():
+    """The terrain mesh's vertices are the field's samples, and its triangles are MuJoCo's: each triangle is
+    planar and the ground's height (:func:`height_at`, checked against mj_ray in the terrain tests) at its
+    centroid is the mean of its corners' (the other diagonal would miss by the cell's curvature)."""
+    from supertrack.sim.terrain import TerrainConfig, height_at, make_heights
+    from supertrack.viz.view import terrain_mesh
+
+    cfg = TerrainConfig(kind="rough", amplitude=0.1, wavelength=0.4, size=3.0, cell=0.1, seed=4)
+    vertices, faces = terrain_mesh(cfg)
+    heights = make_heights(cfg)
+    n = heights.shape[0]
+    assert vertices.shape == (n * n, 3) and faces.shape == (2 * (n - 1) ** 2, 3) and faces.max() == n * n - 1
+    assert np.allclose(vertices[:, 2], heights.ravel(), atol=1e-6)
+    assert np.allclose(vertices[:, :2].min(0), -1.5) and np.allclose(vertices[:, :2].max(0), 1.5)
+    corners = vertices[faces].astype(np.float64)  # [F, 3, 3]
+    centroid = corners.mean(1)
+    ground = height_at(torch.from_numpy(heights), cfg.cell, torch.from_numpy(centroid[:, :2])).numpy()
+    assert np.allclose(ground, centroid[:, 2], atol=1e-6)
+    up = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2]
+    assert (up > 0).all(), "every triangle faces up (counter-clockwise from above)"
+
+
+def test_the_page_draws_rough_ground_and_throws_boxes(run: Run):
+    """`view` on rough ground with boxes: the ground is the heightfield (copies around the origin), not the grid;
+    with the clock off no box flies; "throw a box" throws one at the character as the gym would (2 m away, level
+    with its chest, at 5 m/s), and the drawn box follows it; the clock on throws on its own."""
+    from supertrack.sim.step import with_world
+    from supertrack.viz.view import Viewer
+
+    run.set_world(with_world(run.config.gym, terrain={"kind": "rough", "size": 4.0}, boxes={"mass": 5.0}))
+    live = LiveCharacter(run)
+    assert live.box_count == 2
+    viewer = Viewer(live, host="127.0.0.1", port=free_port())
+    try:
+        assert type(viewer.floor).__name__ == "BatchedMeshHandle" and len(viewer.floor.batched_positions) == 9
+        assert len(viewer.box_frames) == 2
+        live.shard.boxes_on_clock = False
+        for _ in range(70):  # past the first throw's time on the clock
+            viewer.step()
+        assert (live.boxes()[0][:, 2] < -5).all(), "a box flew with the clock off"
+        chest = 0.5 * (live.shard.sim.pos[0, 0] + live.shard.sim.pos[0, run.character.head]).double().numpy()
+        viewer.throw_box()
+        viewer.step()
+        pos, _ = live.boxes()
+        away = np.linalg.norm(pos[0, :2] - chest[:2])
+        assert 1.7 < away < 2.1 and abs(pos[0, 2] - chest[2]) < 0.1, (pos[0], chest)
+        assert np.allclose(viewer.box_frames[0].position, pos[0]) and pos[1, 2] < -5
+        live.shard.boxes_on_clock = True
+        for _ in range(60):
+            viewer.step()
+        assert live.boxes()[0][1, 2] > -5, "the clock threw the next box"
+    finally:
+        viewer.stop()
