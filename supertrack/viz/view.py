@@ -113,10 +113,9 @@ class Viewer:
             self.floor = scene.add_batched_meshes_simple(
                 "/floor", vertices, faces, batched_wxyzs=[(1.0, 0.0, 0.0, 0.0)] * len(at), batched_positions=at,
                 batched_colors=TERRAIN_RGB, lod="off", cast_shadow=False)
-        self.box_frames = []
-        for k in range(live.box_count):
-            size = live.run.config.gym.boxes.size
-            self.box_frames.append(scene.add_box(f"/boxes/box{k}", color=BOX_RGB, dimensions=(size, size, size)))
+        edge = live.run.config.gym.boxes.size
+        self.box_frames = [scene.add_box(f"/boxes/box{k}", color=BOX_RGB, dimensions=(edge,) * 3)
+                           for k in range(live.box_count)]
         shapes = character_shapes(live.run.character.mjcf)
         nbodies = live.run.character.num_bodies
         puppets = ("sim", "ghost", "prediction") if live.can_predict else ("sim", "ghost")
