@@ -383,6 +383,30 @@ def cmd_render_world_model(args: argparse.Namespace) -> None:
     print(f"wrote {path}")
 
 
+def cmd_bench_control(args: argparse.Namespace) -> None:
+    from supertrack.bench.control import bench_control
+    from supertrack.mocap.database import load_database
+
+    _setup_threads(1)  # the controller runs beside the simulation on one core
+    cfg = _match_config(args.joints)
+    db = load_database(args.data)
+    print(f"bench control: {_clip_names([c.name for c in db.clips])}, the player (seed {args.seed}) for "
+          f"{args.seconds:g} s, a search every {args.search_every} frames", flush=True)
+    r = bench_control(db.clips, cfg, args.seconds, args.seed, args.search_every, args.settle)
+    s, n = r["search_ms"], r["naive_search_ms"]
+    print(f"{r['rows']:,} rows, {r['searches']:,} searches: {s['median']:.3f} ms median, {s['p99']:.3f} p99, "
+          f"{s['max']:.3f} max; naive cdist {n['median']:.3f} ms median (ratio {r['ratio']:.2f}); a whole control "
+          f"step {r['step_ms']['median']:.3f} ms median, {r['step_ms']['max']:.3f} max; {r['jumps_per_s']:.2f} "
+          f"jumps a second; built in {r['build_s']:.1f} s")
+    v, sp, f = r["velocity_error_m_s"], r["speed_error_m_s"], r["facing_error_deg"]
+    print(f"follow, {r['settled_frames']:,} of {r['frames']:,} frames at least {r['settle_s']:g} s after the stick "
+          f"changed: velocity error {v['mean']:.3f} m/s mean ({v['median']:.3f} median), speed error "
+          f"{sp['mean']:.3f} m/s mean, facing error {f['mean']:.1f} deg mean ({f['median']:.1f} median); "
+          f"{r['machine']['cpu']}, {r['machine']['torch_threads']} thread")
+    if args.json:
+        _print_json(r)
+
+
 def cmd_bench_identical(args: argparse.Namespace) -> None:
     from supertrack.bench.identical import compare_runs
 
@@ -954,6 +978,18 @@ def build_parser() -> argparse.ArgumentParser:
     bw.add_argument("--windows", type=int, default=512, help="rollout windows (default 512)")
     bw.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bw.set_defaults(fn=cmd_bench_world_model)
+
+    bn = bench.add_parser("control", help="the motion-matching controller: search time (against a naive search) "
+                                           "and how closely it follows a scripted player")
+    bn.add_argument("--data", required=True, help="the locomotion database (a data spec of BVH takes)")
+    bn.add_argument("--seconds", type=float, default=120.0, help="seconds the player drives it (default 120)")
+    bn.add_argument("--seed", type=int, default=0, help="the player's seed (default 0)")
+    bn.add_argument("--search-every", type=int, default=10, help="frames between searches (default 10)")
+    bn.add_argument("--settle", type=float, default=1.0, metavar="S",
+                    help="follow errors over frames this long after the stick last changed (default 1 s)")
+    bn.add_argument("--joints", default=None, help="HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT (default LaFAN1's)")
+    bn.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bn.set_defaults(fn=cmd_bench_control)
 
     bi = bench.add_parser("identical", help="whether runs' checkpoints hold the same networks and optimiser states, "
                                             "to the bit (a before/after of a change in minutes)")

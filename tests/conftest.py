@@ -86,6 +86,22 @@ def synthetic_clip(frames: int = 120, fps: float = 60.0, cyclic: bool = False) -
                 source_fps=fps)
 
 
+def synthetic_match_config():
+    """The motion-matching joints (hips, feet) of the synthetic skeleton."""
+    from supertrack.control.features import MatchConfig
+
+    return MatchConfig(hips="pelvis", left_hip="l_hip", right_hip="r_hip", left_foot="l_ankle", right_foot="r_ankle")
+
+
+def synthetic_walks() -> list[Clip]:
+    """Two straight walks along -Y (the synthetic clip, 4 s), one of them faster by a quarter: a locomotion
+    database for the motion-matching tests."""
+    slow = synthetic_clip(240)
+    fast = dataclasses.replace(slow, name="fast", root_pos=slow.root_pos * torch.tensor([1.0, 1.25, 1.0],
+                                                                                        dtype=torch.float64))
+    return [slow, fast]
+
+
 def synthetic_deepmimic(folder: Path):
     """The DeepMimic humanoid (hinge knees and elbows) and its reference of the synthetic DeepMimic
     motion written into ``folder``: what :func:`deepmimic_walk` gives, without the shared data."""

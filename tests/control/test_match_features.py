@@ -8,14 +8,13 @@ import math
 
 import pytest
 import torch
-from conftest import synthetic_clip
+from conftest import synthetic_clip, synthetic_match_config
 
 from supertrack.control.features import FUTURE, GROUPS, MatchConfig, MatchDatabase, clip_features
 from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_from_axis_angle, quat_mul, quat_rotate
 
-SYNTHETIC = MatchConfig(hips="pelvis", left_hip="l_hip", right_hip="r_hip", left_foot="l_ankle",
-                        right_foot="r_ankle")
+SYNTHETIC = synthetic_match_config()
 
 
 def slices() -> dict[str, slice]:

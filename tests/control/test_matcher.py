@@ -3,23 +3,15 @@ poses are whole rotations that change smoothly across its jumps, and the scripte
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
-from conftest import synthetic_clip
-from test_match_features import SYNTHETIC
+from conftest import synthetic_match_config, synthetic_walks
 
 from supertrack.control.matcher import MotionMatcher, RandomPlayer, record
 from supertrack.math.quat import quat_angle
 from supertrack.mocap.skeleton import forward_kinematics
 
-
-def clips():
-    """Two straight walks along -Y (the synthetic clip), one of them faster by a quarter."""
-    slow = synthetic_clip(240)
-    fast = dataclasses.replace(synthetic_clip(240), name="fast", root_pos=synthetic_clip(240).root_pos * torch.tensor(
-        [1.0, 1.25, 1.0], dtype=torch.float64))
-    return [slow, fast]
+clips = synthetic_walks
+SYNTHETIC = synthetic_match_config()
 
 
 def test_the_character_walks_on_with_smooth_poses_across_jumps():
