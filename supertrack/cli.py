@@ -319,9 +319,17 @@ def cmd_render(args: argparse.Namespace) -> None:
     from supertrack.viz.video import render_tracking
 
     _setup_threads(1)
+    at = None
+    if args.at:
+        try:
+            at = [float(t) for t in args.at.split(",")]
+        except ValueError:
+            raise SupertrackError(f"--at {args.at!r}: seconds, comma-separated (1.0,1.2,1.4)") from None
+        if not args.out.lower().endswith(".png"):
+            raise SupertrackError("--at picks a strip's moments: give a .png --out")
     run = open_run(args.run, world=_world_changes(args))
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
-    path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True))
+    path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True), at=at)
     print(f"wrote {path}")
 
 
@@ -944,9 +952,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     rd = sub.add_parser("render", help="video of the policy tracking a clip, the mocap as a ghost")
     rd.add_argument("run", help="run folder")
-    rd.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif")
+    rd.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif, or FILE.png: a strip of moments (--at)")
     rd.add_argument("--seconds", type=float, default=10.0, help="length (default 10)")
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
+    rd.add_argument("--at", default=None, metavar="T1,T2,...",
+                    help="with a .png --out: the strip's moments in seconds (default four, evenly to --seconds)")
     _add_world_args(rd, "the run's own")
     rd.set_defaults(fn=cmd_render)
 

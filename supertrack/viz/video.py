@@ -41,35 +41,64 @@ def _qpos(shard: GymShard) -> np.ndarray:
     return shard.qpos(0)
 
 
+def write_strip(images: list[np.ndarray], out: str | Path) -> Path:
+    """Images ``[H, W, 3]`` side by side, as one PNG."""
+    from PIL import Image
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.concatenate(images, axis=1)).save(out)
+    return out
+
+
+def strip_steps(at: list[float] | None, seconds: float, fps: float) -> list[int]:
+    """The control steps (0-based) after which a strip's frames are taken: at the times ``at`` (seconds;
+    default four, evenly to ``seconds``), each the step whose end is nearest, so a frame at 1.02 s is
+    labelled 1.02 s."""
+    times = list(at) if at else [seconds * (k + 1) / 4 for k in range(4)]
+    if not times or min(times) <= 0:
+        raise SupertrackError(f"a strip's moments must be after 0 s (got {times})")
+    return [max(0, int(round(t * fps)) - 1) for t in times]
+
+
 def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str | None = None,
-                    width: int = 640, height: int = 480, progress=None) -> Path:
+                    width: int = 640, height: int = 480, progress=None, at: list[float] | None = None) -> Path:
     """The simulated character following ``clip`` (default: the first) with the reference as a
-    translucent ghost. A non-cyclic clip that ends restarts from its first frame."""
+    translucent ghost. A non-cyclic clip that ends restarts from its first frame. ``.png`` gives a
+    strip of the moments ``at`` (seconds; default four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
     shard, c = _shard(run, clip)
     name = run.reference.names[c]
     gym = run.config.gym
-    scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     fps = run.reference.fps
-    every = max(1, int(round(fps / VIDEO_FPS)))
+    strip = Path(out).suffix.lower() == ".png"
+    if strip:
+        picks = strip_steps(at, seconds, fps)
+        steps, want = max(picks) + 1, set(picks)
+    else:
+        every = max(1, int(round(fps / VIDEO_FPS)))
+        steps, want = int(seconds * fps), set(range(0, int(seconds * fps), every))
+    scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     frames = []
-    steps = int(seconds * fps)
     try:
-        _track(run, shard, scene, c, name, steps, every, frames, progress)
+        _track(run, shard, scene, c, name, steps, want, frames, progress)
     except KeyboardInterrupt:  # keep what was rendered
         if progress is not None:
             progress(f"  interrupted: writing the {len(frames)} frames rendered so far")
     scene.close()
     if not frames:
         raise SupertrackError("nothing was rendered")
+    if strip:
+        return write_strip(frames, out)
     return write_video(frames, out, fps / every)
 
 
-def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: int, every: int,
+def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: int, want: set[int],
            frames: list, progress) -> None:
+    """``steps`` control steps of the policy, a frame drawn after each step in ``want``."""
     fps = run.reference.fps
     for i in range(steps):
         _act(run, shard)
-        if i % every == 0:
+        if i in want:
             scene.set_puppet(0, shard.kinematic(0).kin[0])
             frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap)"))
         ref = run.reference
@@ -105,12 +134,6 @@ def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup
         images.append(scene.frame(q, f"frame {k:2d}/{frames_ahead}   solid: simulation   orange: world model",
                                   follow=p.pos[0].numpy()))
     scene.close()
-    out = Path(out)
-    if out.suffix.lower() == ".png":
-        from PIL import Image
-
-        picks = [images[i] for i in np.linspace(0, frames_ahead, 4).round().astype(int)]
-        out.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(np.concatenate(picks, axis=1)).save(out)
-        return out
+    if Path(out).suffix.lower() == ".png":
+        return write_strip([images[i] for i in np.linspace(0, frames_ahead, 4).round().astype(int)], out)
     return write_video(images, out, fps=10.0)

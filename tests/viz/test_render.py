@@ -87,3 +87,19 @@ def test_the_world_model_view_rolls_out_64_frames_and_more(scene_parts, tmp_path
     strip = imageio.imread(render_world_model(run, tmp_path / "wm.png", frames_ahead=64, warmup_s=0.1, width=96,
                                               height=72))
     assert strip.shape[:2] == (72, 4 * 96)
+
+
+def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path):
+    """render --out X.png: one frame a moment, side by side, each after the control step that ends nearest it (1.02 s
+    at 60 Hz: the 61st); four moments evenly to --seconds by default; a moment at 0 s or before is a clear error."""
+    from supertrack.viz.video import render_tracking, strip_steps
+
+    assert strip_steps([1.02, 0.5], 10.0, 60.0) == [60, 29]
+    assert strip_steps(None, 2.0, 60.0) == [29, 59, 89, 119]
+    with pytest.raises(SupertrackError, match="after 0 s"):
+        strip_steps([0.0], 2.0, 60.0)
+    path = render_tracking(untrained_run, tmp_path / "strip.png", at=[0.05, 0.3], width=160, height=120)
+    img = imageio.imread(path)
+    assert img.shape == (120, 320, 3)
+    left, right = img[:, :160].astype(int), img[:, 160:].astype(int)
+    assert np.abs(left - right).mean() > 0.5, "the two moments look the same"
