@@ -327,6 +327,24 @@ def cmd_render(args: argparse.Namespace) -> None:
             raise SupertrackError(f"--at {args.at!r}: seconds, comma-separated (1.0,1.2,1.4)") from None
         if not args.out.lower().endswith(".png"):
             raise SupertrackError("--at picks a strip's moments: give a .png --out")
+    if args.control:
+        if args.clip or at:
+            raise SupertrackError("--control renders the steered controller: no --clip or --at")
+        from supertrack.control.live import SteeredCharacter
+        from supertrack.control.matcher import MotionMatcher, RandomPlayer
+        from supertrack.mocap.database import load_database
+        from supertrack.viz.video import render_steered
+
+        run = open_run(args.run, args.control, world=_world_changes(args))
+        matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
+                                search_every=args.search_every)
+        live = SteeredCharacter(run, matcher)
+        print(f"render: {args.run} tracking a motion-matching controller on {args.control}, steered by the scripted "
+              f"player (seed {args.player_seed}), -> {args.out}, {args.seconds:g} s", flush=True)
+        path = render_steered(live, args.out, args.seconds, RandomPlayer(args.player_seed, fps=matcher.fps),
+                              progress=lambda m: print(m, flush=True))
+        print(f"wrote {path}: {live.falls} falls in {args.seconds:g} s")
+        return
     run = open_run(args.run, world=_world_changes(args))
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
     path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True), at=at)
@@ -957,6 +975,14 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
     rd.add_argument("--at", default=None, metavar="T1,T2,...",
                     help="with a .png --out: the strip's moments in seconds (default four, evenly to --seconds)")
+    rd.add_argument("--control", default=None, metavar="SPEC",
+                    help="render the character tracking a motion-matching controller on this locomotion database, "
+                         "steered by the scripted player of `control record` (the ghost: the controller's pose)")
+    rd.add_argument("--player-seed", type=int, default=1, help="with --control: the player's seed (default 1: not "
+                                                                "`control record`'s default 0)")
+    rd.add_argument("--joints", default=None, help="with --control: HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT "
+                                                   "(default LaFAN1's)")
+    rd.add_argument("--search-every", type=int, default=10, help="with --control: frames between searches (default 10)")
     _add_world_args(rd, "the run's own")
     rd.set_defaults(fn=cmd_render)
 

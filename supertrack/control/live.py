@@ -57,9 +57,14 @@ class ControlledReference:
         """The stick: ``direction [2]`` on the ground (world frame, length up to 1; zero stops),
         walking or running. The character is asked to face where it goes; stopped, where it faced."""
         direction = direction.double()
-        self.desired_vel = stick_velocity(direction, RUN_SPEED if run else WALK_SPEED)
-        if float(direction.norm()) > 1e-6:
-            self.desired_facing = torch.atan2(direction[1], direction[0])
+        facing = torch.atan2(direction[1], direction[0]) if float(direction.norm()) > 1e-6 else self.desired_facing
+        self.ask(stick_velocity(direction, RUN_SPEED if run else WALK_SPEED), facing)
+
+    def ask(self, velocity: Tensor, facing: Tensor) -> None:
+        """What a player asks for, directly: ground ``velocity [2]`` (m/s, world) and ``facing`` (rad
+        about +z), as the scripted :class:`~supertrack.control.matcher.RandomPlayer` gives them."""
+        self.desired_vel = velocity.double()
+        self.desired_facing = torch.as_tensor(facing, dtype=torch.float64)
 
     def advance(self) -> None:
         """One frame on: the controller steps with the player's input."""
@@ -95,6 +100,10 @@ class SteeredCharacter(LiveCharacter):
 
     def steer(self, direction: Tensor, run: bool = False) -> None:
         self.reference.steer(direction, run)
+
+    def ask(self, velocity: Tensor, facing: Tensor) -> None:
+        """A player's velocity and facing, directly (:meth:`ControlledReference.ask`)."""
+        self.reference.ask(velocity, facing)
 
     @property
     def desired_heading(self) -> float:

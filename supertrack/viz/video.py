@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,37 @@ def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: in
             shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))
         if progress is not None and (i + 1) % int(5 * fps) == 0:
             progress(f"  {(i + 1) / fps:.0f} s rendered")
+
+
+def render_steered(live, out: str | Path, seconds: float, player, width: int = 640, height: int = 480,
+                   progress=None) -> Path:
+    """A :class:`~supertrack.control.live.SteeredCharacter` (``live``) whose controller ``player``
+    drives (what asks for ``(velocity [2], facing)`` each frame: the scripted RandomPlayer), the
+    controller's pose as the ghost; after a fall it starts again in the controller's pose."""
+    run = live.run
+    gym = run.config.gym
+    scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
+    every = max(1, int(round(live.fps / VIDEO_FPS)))
+    frames = []
+    try:
+        for i in range(int(seconds * live.fps)):
+            vel, facing = player()
+            live.ask(vel, facing)
+            live.step()
+            if i % every == 0:
+                scene.set_puppet(0, live.reference.now.kin[0])
+                label = (f"steered: {float(vel.norm()):.1f} m/s towards {math.degrees(float(facing)):4.0f} deg   "
+                         f"t = {(i + 1) / live.fps:5.2f} s   falls {live.falls}   (ghost: the controller)")
+                frames.append(scene.frame(_qpos(live.shard), label))
+            if progress is not None and (i + 1) % int(5 * live.fps) == 0:
+                progress(f"  {(i + 1) / live.fps:.0f} s rendered, {live.falls} falls")
+    except KeyboardInterrupt:  # keep what was rendered
+        if progress is not None:
+            progress(f"  interrupted: writing the {len(frames)} frames rendered so far")
+    scene.close()
+    if not frames:
+        raise SupertrackError("nothing was rendered")
+    return write_video(frames, out, live.fps / every)
 
 
 def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup_s: float = 1.0,

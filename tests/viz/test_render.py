@@ -103,3 +103,22 @@ def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path
     assert img.shape == (120, 320, 3)
     left, right = img[:, :160].astype(int), img[:, 160:].astype(int)
     assert np.abs(left - right).mean() > 0.5, "the two moments look the same"
+
+
+def test_a_video_of_the_steered_character(untrained_run, tmp_path):
+    """render --control: the character tracks a motion-matching controller that a player drives (here one that
+    asks to walk on along -Y), a video frame every other control step, and the controller moves as asked."""
+    from conftest import synthetic_match_config, synthetic_walks
+
+    from supertrack.control.live import SteeredCharacter
+    from supertrack.control.matcher import MotionMatcher
+    from supertrack.viz.video import render_steered
+
+    live = SteeredCharacter(untrained_run, MotionMatcher(synthetic_walks(), synthetic_match_config()))
+    start = live.reference.matcher.origin.clone()
+    want = torch.tensor([0.0, -1.0], dtype=torch.float64), torch.tensor(-np.pi / 2, dtype=torch.float64)
+    path = render_steered(live, tmp_path / "steer.gif", 0.5, lambda: want, width=160, height=120)
+    assert len([f for f in imageio.get_reader(path)]) == 15
+    moved = live.reference.matcher.origin - start
+    assert float(moved[1]) == pytest.approx(-0.5, abs=0.2)
+    assert torch.equal(live.reference.desired_vel, want[0])
