@@ -464,6 +464,12 @@ def cmd_bench_world_model(args: argparse.Namespace) -> None:
 
 
 # -- demo ---------------------------------------------------------------------------------
+def demo_args(*argv: str) -> argparse.Namespace:
+    """The arguments of the command line ``supertrack ARGV...``, every flag's default included: what the
+    demo hands to the commands it runs, so a flag added to one of them needs nothing here."""
+    return build_parser().parse_args(list(argv))
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     import time
 
@@ -474,17 +480,15 @@ def cmd_demo(args: argparse.Namespace) -> None:
           "render a video.\n", flush=True)
     if os.path.exists(os.path.join(out, "checkpoint.pt")):
         raise SupertrackError(f"{out} already holds a run: remove it or pass --out")
-    cmd_train(argparse.Namespace(data=args.data, preset="cpu", minutes=args.minutes, iterations=None, out=out,
-                                 resume=False, seed=0, characters=None, set=None, json=False, init_from=None,
-                                 freeze=None))
+    cmd_train(demo_args("train", "--data", args.data, "--preset", "cpu", "--minutes", repr(args.minutes), "--out", out,
+                        "--seed", "0"))
     print("\nevaluating the trained policy (32 episodes, 10 s each at most):", flush=True)
-    cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="trained", seed=0,
-                                per_clip=False, no_plots=False, json=False))
+    cmd_eval(demo_args("eval", out, "--episodes", "32", "--max-seconds", "10", "--policy", "trained", "--seed", "0"))
     print("\nand plain PD towards the mocap (the floor), on the same starts:", flush=True)
-    cmd_eval(argparse.Namespace(run=out, data=None, episodes=32, max_seconds=10.0, policy="zero", seed=0,
-                                per_clip=False, no_plots=True, json=False))
+    cmd_eval(demo_args("eval", out, "--episodes", "32", "--max-seconds", "10", "--policy", "zero", "--seed", "0",
+                       "--no-plots"))
     print("\nrendering 8 s of the trained character with the mocap as a ghost:", flush=True)
-    cmd_render(argparse.Namespace(run=out, out=os.path.join(out, "tracking.mp4"), seconds=8.0, clip=None))
+    cmd_render(demo_args("render", out, "--out", os.path.join(out, "tracking.mp4"), "--seconds", "8"))
     print(f"""
 demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
   config.yaml     the resolved settings of the run

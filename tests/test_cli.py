@@ -230,3 +230,28 @@ def test_ray_address_needs_gatherers_and_ray_is_not_imported_without_them(capsys
     code = ("import sys, supertrack.cli, supertrack.learn.trainer, supertrack.learn.collector; "
             "print('ray' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"
+
+
+def test_the_demo_hands_each_command_every_flag_it_reads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]):
+    """`supertrack demo` runs train, eval (trained, then plain PD) and render with the arguments their own command
+    lines would give, every flag's default included: a flag added to train (--gatherers, --terrain ...) must not
+    break the README's first command (it once did: the demo's hand-built arguments lacked ray_address)."""
+    import supertrack.cli as cli
+
+    calls: list[tuple[str, dict]] = []
+    for name in ("cmd_train", "cmd_eval", "cmd_render"):
+        monkeypatch.setattr(cli, name, lambda args, name=name: calls.append((name, vars(args))))
+    out = str(tmp_path / "demo")
+    assert main(["demo", "--out", out, "--minutes", "0.5"]) == 0
+    assert [n for n, _ in calls] == ["cmd_train", "cmd_eval", "cmd_eval", "cmd_render"]
+    parser = cli.build_parser()
+    full = {"cmd_train": ["train"], "cmd_eval": ["eval", out], "cmd_render": ["render", out, "--out", "x.mp4"]}
+    for name, args in calls:
+        assert set(args) == set(vars(parser.parse_args(full[name]))), name
+    train, trained, zero, render = (a for _, a in calls)
+    assert train["minutes"] == 0.5 and train["preset"] == "cpu" and train["out"] == out and train["seed"] == 0
+    assert train["data"] == [cli.DEFAULT_DATA] or train["data"] == cli.DEFAULT_DATA
+    assert trained["policy"] == "trained" and zero["policy"] == "zero" and zero["no_plots"] and not trained["no_plots"]
+    assert trained["episodes"] == 32 and trained["max_seconds"] == 10.0
+    assert render["out"] == str(Path(out) / "tracking.mp4") and render["seconds"] == 8.0
