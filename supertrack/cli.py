@@ -503,8 +503,10 @@ What the figures mean: normalised episode length is how much of a 512-frame (8.5
 character lasts before its head is 25 cm off the mocap's; survival S(t) is the fraction of
 characters still up after t seconds; position error is the mean distance between simulated and
 mocap bodies. On a 2-core CPU the walk's evaluation leaves plain PD's level between 2.5 and 5
-minutes of training, and three seeds were at 1.00 from 5 minutes on (docs/results.md, "Learning
-speed"; training.png shows the gym's curve, with exploration noise, which reads lower).
+minutes of training and was at 0.95 or more by 7.5 minutes in each of the eight seeds measured
+(docs/results.md, "Learning speed"); the demo's 9 minutes include the fetch and the compile, so
+its run can end short of that (0.88 once): train on from here (below). training.png shows the
+gym's curve, with exploration noise, which reads lower.
 Watch it live in a browser: supertrack view {out}   (then open http://localhost:8080)
 Train on from here with: supertrack train --out {out} --resume --minutes 15""")
 
