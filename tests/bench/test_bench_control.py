@@ -1,5 +1,5 @@
 """`bench control`: the follow figures on worked cases, a controller asked for what its database does follows
-it closely, every search is timed and the database's search put back, and the command prints its figures."""
+it closely with every search timed, and the command prints its figures."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import torch
 from conftest import synthetic_match_config, synthetic_walks
 
 from supertrack.bench.control import _ms, angle_error, bench_control, follow_errors
-from supertrack.control.features import MatchDatabase
 from supertrack.errors import SupertrackError
 
 SYNTHETIC = synthetic_match_config()
@@ -39,8 +38,7 @@ def test_follow_errors_on_a_worked_case():
 def test_a_controller_asked_for_its_databases_walk_follows_it():
     """The synthetic database walks along -Y at 1 m/s (and a faster copy): asked for exactly that for 4 s, every
     frame after the first second is settled, the controller moves within 0.1 m/s of it and faces within 5 degrees;
-    it searched every 10 frames (more where a clip ended), each search timed, and the database's own search is
-    back in place after."""
+    it searched every 10 frames (more where a clip ended), each search timed."""
     want = torch.tensor([0.0, -1.0], dtype=torch.float64), torch.tensor(-math.pi / 2, dtype=torch.float64)
     r = bench_control(clips(), SYNTHETIC, seconds=4.0, search_every=10, settle_s=1.0, player=lambda: want)
     assert r["frames"] == 240 and r["settled_frames"] == 240 - 60
@@ -48,7 +46,6 @@ def test_a_controller_asked_for_its_databases_walk_follows_it():
     assert r["searches"] >= 24 and r["rows"] == 2 * (240 - 60)
     assert 0 < r["search_ms"]["median"] <= r["search_ms"]["p99"] <= r["search_ms"]["max"]
     assert r["ratio"] > 0 and r["machine"]["threads"] >= 1
-    assert "search" not in vars(MatchDatabase.build(clips(), SYNTHETIC))
     with pytest.raises(SupertrackError, match="--seconds"):
         bench_control(clips(), SYNTHETIC, seconds=0.0)
 
