@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -42,6 +43,21 @@ def _qpos(shard: GymShard) -> np.ndarray:
     return shard.qpos(0)
 
 
+@contextlib.contextmanager
+def _rendering(scene: Scene, frames: list, progress):
+    """Around a rendering loop that fills ``frames``: Ctrl-C stops it and keeps what was rendered, the
+    scene is closed either way, and nothing rendered is an error."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        if progress is not None:
+            progress(f"  interrupted: writing the {len(frames)} frames rendered so far")
+    finally:
+        scene.close()
+    if not frames:
+        raise SupertrackError("nothing was rendered")
+
+
 def write_strip(images: list[np.ndarray], out: str | Path) -> Path:
     """Images ``[H, W, 3]`` side by side, as one PNG."""
     from PIL import Image
@@ -80,14 +96,8 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
         steps, want = int(seconds * fps), set(range(0, int(seconds * fps), every))
     scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     frames = []
-    try:
+    with _rendering(scene, frames, progress):
         _track(run, shard, scene, c, name, steps, want, frames, progress)
-    except KeyboardInterrupt:  # keep what was rendered
-        if progress is not None:
-            progress(f"  interrupted: writing the {len(frames)} frames rendered so far")
-    scene.close()
-    if not frames:
-        raise SupertrackError("nothing was rendered")
     if strip:
         return write_strip(frames, out)
     return write_video(frames, out, fps / every)
@@ -119,7 +129,7 @@ def render_steered(live, out: str | Path, seconds: float, player, width: int = 6
     scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     every = max(1, int(round(live.fps / VIDEO_FPS)))
     frames = []
-    try:
+    with _rendering(scene, frames, progress):
         for i in range(int(seconds * live.fps)):
             vel, facing = player()
             live.ask(vel, facing)
@@ -131,12 +141,6 @@ def render_steered(live, out: str | Path, seconds: float, player, width: int = 6
                 frames.append(scene.frame(_qpos(live.shard), label))
             if progress is not None and (i + 1) % int(5 * live.fps) == 0:
                 progress(f"  {(i + 1) / live.fps:.0f} s rendered, {live.falls} falls")
-    except KeyboardInterrupt:  # keep what was rendered
-        if progress is not None:
-            progress(f"  interrupted: writing the {len(frames)} frames rendered so far")
-    scene.close()
-    if not frames:
-        raise SupertrackError("nothing was rendered")
     return write_video(frames, out, live.fps / every)
 
 
