@@ -314,6 +314,18 @@ def _eval_plots(result: dict, args: argparse.Namespace, name: str) -> None:
     print("wrote " + ", ".join(result[k] for k in ("per_clip_png", "survival_png", "training_png") if k in result))
 
 
+def _steered_character(run, args: argparse.Namespace):
+    """``run``'s character tracking a motion-matching controller on ``args.control`` (``--joints``,
+    ``--search-every``): what `view --control` and `render --control` drive."""
+    from supertrack.control.live import SteeredCharacter
+    from supertrack.control.matcher import MotionMatcher
+    from supertrack.mocap.database import load_database
+
+    matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
+                            search_every=args.search_every)
+    return SteeredCharacter(run, matcher)
+
+
 def cmd_render(args: argparse.Namespace) -> None:
     from supertrack.eval.run import open_run
     from supertrack.viz.video import render_tracking
@@ -330,15 +342,11 @@ def cmd_render(args: argparse.Namespace) -> None:
     if args.control:
         if args.clip or at:
             raise SupertrackError("--control renders the steered controller: no --clip or --at")
-        from supertrack.control.live import SteeredCharacter
-        from supertrack.control.matcher import MotionMatcher, RandomPlayer
-        from supertrack.mocap.database import load_database
+        from supertrack.control.matcher import RandomPlayer
         from supertrack.viz.video import render_steered
 
-        run = open_run(args.run, args.control, world=_world_changes(args))
-        matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
-                                search_every=args.search_every)
-        live = SteeredCharacter(run, matcher)
+        live = _steered_character(open_run(args.run, args.control, world=_world_changes(args)), args)
+        matcher = live.reference.matcher
         print(f"render: {args.run} tracking a motion-matching controller on {args.control}, steered by the scripted "
               f"player (seed {args.player_seed}), -> {args.out}, {args.seconds:g} s", flush=True)
         path = render_steered(live, args.out, args.seconds, RandomPlayer(args.player_seed, fps=matcher.fps),
@@ -371,13 +379,8 @@ def cmd_view(args: argparse.Namespace) -> None:
         print(f"view: {boxes.mass:g} kg boxes, one every {boxes.every_s:g} s (the page throws one now, or stops "
               "the clock)", flush=True)
     if args.control:
-        from supertrack.control.live import SteeredCharacter
-        from supertrack.control.matcher import MotionMatcher
-        from supertrack.mocap.database import load_database
-
-        matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
-                                search_every=args.search_every)
-        live = SteeredCharacter(run, matcher)
+        live = _steered_character(run, args)
+        matcher = live.reference.matcher
         print(f"view: steering a motion-matching controller on {args.control} ({len(matcher.db.features):,} "
               "matchable frames): keys W A S D on the page (shift runs, X stops), or its buttons", flush=True)
     else:

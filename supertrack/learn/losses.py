@@ -172,12 +172,16 @@ def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma
                           opt.survival, opt.keep_offsets)
 
 
+def frame_noise(k_vel: Tensor, sigma: float) -> Tensor:
+    """One frame's noise on the offsets, ``[N, J, 3]`` for ``k_vel [N, W, J, 3]``."""
+    return sigma * torch.randn(k_vel.shape[0], *k_vel.shape[2:], device=k_vel.device)
+
+
 def policy_noise(k_vel: Tensor, sigma: float) -> Tensor:
     """The offsets' noise of a whole window at once, ``[W - 1, N, J, 3]`` for ``k_vel [N, W, J, 3]``
     (frame ``i`` of the rollout takes ``[i]``): what a compiled window (:func:`policy_rollout`)
-    is given, drawn outside it."""
-    n, w = k_vel.shape[:2]
-    return sigma * torch.randn(w - 1, n, *k_vel.shape[2:], device=k_vel.device)
+    is given, drawn outside it, frame after frame as the rollout would draw it itself."""
+    return torch.stack([frame_noise(k_vel, sigma) for _ in range(k_vel.shape[1] - 1)])
 
 
 def policy_rollout(policy: Policy, model: WorldModel, win: Window, k_rot: Tensor, k_vel: Tensor, dt: float,
@@ -195,8 +199,7 @@ def policy_rollout(policy: Policy, model: WorldModel, win: Window, k_rot: Tensor
     for i in range(w - 1):
         if window_grad_cap > 0 and i > 0:
             x = x.map(lambda t: cap_window_grads(t, window_grad_cap))
-        n_i = sigma * torch.randn(*k_vel.shape[:1], *k_vel.shape[2:], device=k_vel.device) if noise is None \
-            else noise[i]
+        n_i = frame_noise(k_vel, sigma) if noise is None else noise[i]
         x, o = frame(policy, model, x, kin[:, i + 1], k_rot[:, i + 1], k_vel[:, i + 1], n_i, dt)
         if keep_offsets is not None and o.requires_grad:
             o.retain_grad()

@@ -133,6 +133,7 @@ def test_policy_rollout_with_the_noise_drawn_first_is_the_loss_with_it_drawn_eac
     torch.manual_seed(1)
     noise = policy_noise(k_vel, 0.1)
     assert noise.shape == (w - 1, n, J, 3)
+    assert torch.equal(noise, torch.stack(frames))  # both scopes draw the same noise from one seed
     assert float(noise.std()) == pytest.approx(0.1, rel=0.3)
     whole = policy_rollout(pol, wm, win, k_rot, k_vel, DT, 0.1, torch.stack(frames))
     assert whole.keys() == per_frame.keys()
