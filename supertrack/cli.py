@@ -476,14 +476,21 @@ def demo_args(*argv: str) -> argparse.Namespace:
 def cmd_demo(args: argparse.Namespace) -> None:
     import time
 
+    from supertrack.mocap.database import load_database
+
     t0 = time.time()
     out = args.out
-    print(f"demo: train SuperTrack on {args.data} for {args.minutes:g} minutes (cpu preset; the first run "
-          "fetches the data and compiles the networks, a minute or two), then evaluate it and plain PD, and "
-          "render a video.\n", flush=True)
+    print(f"demo: train SuperTrack on {args.data} until {args.minutes:g} minutes from now (cpu preset; the "
+          "first run fetches the data and compiles the networks, two minutes or so of them), then evaluate it "
+          "and plain PD, and render a video.\n", flush=True)
     if os.path.exists(os.path.join(out, "checkpoint.pt")):
         raise SupertrackError(f"{out} already holds a run: remove it or pass --out")
-    cmd_train(demo_args("train", "--data", args.data, "--preset", "cpu", "--minutes", repr(args.minutes), "--out", out,
+    load_database(args.data)  # the first run fetches the data here: its minutes come out of the training's
+    minutes = args.minutes - (time.time() - t0) / 60.0
+    if minutes <= 0.5:
+        raise SupertrackError(f"fetching {args.data} took {(time.time() - t0) / 60:.1f} of the demo's "
+                              f"{args.minutes:g} minutes: run it again (the data is cached now) or give --minutes")
+    cmd_train(demo_args("train", "--data", args.data, "--preset", "cpu", "--minutes", repr(minutes), "--out", out,
                         "--seed", "0"))
     print("\nevaluating the trained policy (32 episodes, 10 s each at most):", flush=True)
     cmd_eval(demo_args("eval", out, "--episodes", "32", "--max-seconds", "10", "--policy", "trained", "--seed", "0"))
@@ -507,9 +514,10 @@ character lasts before its head is 25 cm off the mocap's; survival S(t) is the f
 characters still up after t seconds; position error is the mean distance between simulated and
 mocap bodies. On a 2-core CPU the walk's evaluation leaves plain PD's level between 2.5 and 5
 minutes of training and was at 0.95 or more by 7.5 minutes in each of the eight seeds measured
-(docs/results.md, "Learning speed"); the demo's 9 minutes include the fetch and the compile, so
-its run can end short of that (0.88 once): train on from here (below). training.png shows the
-gym's curve, with exploration noise, which reads lower.
+(docs/results.md, "Learning speed"); the demo's {args.minutes:g} minutes include the fetch and the
+compile (two minutes or so on a fresh machine), so on a slow machine its run can end short of that
+(earlier demos with 6 to 7 minutes of training: 0.75 and 0.88): train on from here (below).
+training.png shows the gym's curve, with exploration noise, which reads lower.
 Watch it live in a browser: supertrack view {out}   (then open http://localhost:8080)
 Train on from here with: supertrack train --out {out} --resume --minutes 15""")
 
@@ -1089,7 +1097,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job on the default dataset: train briefly, then evaluate")
     demo.add_argument("--data", default=DEFAULT_DATA, help=f"data spec (default {DEFAULT_DATA})")
-    demo.add_argument("--minutes", type=float, default=9.0, help="training time (default 9)")
+    demo.add_argument("--minutes", type=float, default=10.5,
+                      help="minutes from the demo's start to the end of its training: the data's first fetch and "
+                           "the compile come out of them (default 10.5; the evaluations and the video take "
+                           "about a minute more)")
     demo.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     demo.set_defaults(fn=cmd_demo)
 

@@ -238,20 +238,48 @@ def test_the_demo_hands_each_command_every_flag_it_reads(tmp_path: Path, monkeyp
     lines would give, every flag's default included: a flag added to train (--gatherers, --terrain ...) must not
     break the README's first command (it once did: the demo's hand-built arguments lacked ray_address)."""
     import supertrack.cli as cli
+    import supertrack.mocap.database as database
 
     calls: list[tuple[str, dict]] = []
     for name in ("cmd_train", "cmd_eval", "cmd_render"):
         monkeypatch.setattr(cli, name, lambda args, name=name: calls.append((name, vars(args))))
+    monkeypatch.setattr(database, "load_database", lambda spec: calls.append(("load_database", {"spec": spec})))
     out = str(tmp_path / "demo")
-    assert main(["demo", "--out", out, "--minutes", "0.5"]) == 0
+    assert main(["demo", "--out", out, "--minutes", "3"]) == 0
+    assert calls.pop(0) == ("load_database", {"spec": cli.DEFAULT_DATA})
     assert [n for n, _ in calls] == ["cmd_train", "cmd_eval", "cmd_eval", "cmd_render"]
     parser = cli.build_parser()
     full = {"cmd_train": ["train"], "cmd_eval": ["eval", out], "cmd_render": ["render", out, "--out", "x.mp4"]}
     for name, args in calls:
         assert set(args) == set(vars(parser.parse_args(full[name]))), name
     train, trained, zero, render = (a for _, a in calls)
-    assert train["minutes"] == 0.5 and train["preset"] == "cpu" and train["out"] == out and train["seed"] == 0
+    assert 2.99 < train["minutes"] <= 3 and train["preset"] == "cpu" and train["out"] == out and train["seed"] == 0
     assert train["data"] == [cli.DEFAULT_DATA] or train["data"] == cli.DEFAULT_DATA
     assert trained["policy"] == "trained" and zero["policy"] == "zero" and zero["no_plots"] and not trained["no_plots"]
     assert trained["episodes"] == 32 and trained["max_seconds"] == 10.0
     assert render["out"] == str(Path(out) / "tracking.mp4") and render["seconds"] == 8.0
+
+
+def test_the_demos_minutes_count_from_its_start(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture[str]):
+    """The demo's --minutes run from its start: the data's first fetch comes out of the training's minutes, and
+    a fetch that leaves no time to train is an error that says so (nothing is trained)."""
+    import time
+
+    import supertrack.cli as cli
+    import supertrack.mocap.database as database
+
+    clock = [1000.0]
+    monkeypatch.setattr(time, "time", lambda: clock[0])
+    trained: list[float] = []
+    monkeypatch.setattr(cli, "cmd_train", lambda args: trained.append(args.minutes))
+    for name in ("cmd_eval", "cmd_render"):
+        monkeypatch.setattr(cli, name, lambda args: None)
+    fetch_s = [60.0]
+    monkeypatch.setattr(database, "load_database", lambda spec: clock.__setitem__(0, clock[0] + fetch_s[0]))
+    assert main(["demo", "--out", str(tmp_path / "a"), "--minutes", "3"]) == 0
+    assert trained == [pytest.approx(2.0)]
+    fetch_s[0] = 170.0
+    assert main(["demo", "--out", str(tmp_path / "b"), "--minutes", "3"]) == 2
+    assert trained == [pytest.approx(2.0)]
+    assert "fetching deepmimic:walk took 2.8 of the demo's 3 minutes" in capsys.readouterr().err

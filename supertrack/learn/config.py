@@ -153,7 +153,7 @@ def preset(name: str) -> TrainConfig:
         # iterations of data). README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
-            gym=GymConfig(characters=64, threads=1, compile=True),
+            gym=GymConfig(characters=64, threads=1, compile=False),
             gym_inline=True,
             learner_threads=2,
             world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=3e-3, optimizer="muon",

@@ -51,6 +51,20 @@ LOSS_WEIGHTS = ("reference", "first_batch")
 BEST_MIN_EPISODES = 64  # gym episodes the training curve needs before best.pt is kept
 
 
+def state_needs_grad(frame, at: int):
+    """``frame`` called with its state (argument ``at``, a :class:`BodyState`) always contiguous and
+    requiring grad. A window's first frame starts from a recorded state (a slice of the window, no
+    grad), every later one from a predicted state (contiguous, grad), and torch.compile guards on
+    both: without this each network's frame compiles twice, a minute more of cold compile on 2 cores.
+    The first frame's input gradient is computed and dropped."""
+    def call(*args):
+        x = args[at]
+        if not x.pos.requires_grad and torch.is_grad_enabled():
+            args = (*args[:at], x.map(lambda t: t.detach().contiguous().requires_grad_()), *args[at + 1:])
+        return frame(*args)
+    return call
+
+
 @dataclass
 class Models:
     """The two networks of a run (normalisers inside them); a PPO run has no world model."""
@@ -153,8 +167,9 @@ class Trainer:
         compiled = (lambda f: torch.compile(f, dynamic=False, mode=mode)) if cfg.compile else (lambda f: f)
         self.window_scope = cfg.compile_scope == "window"
         per_frame = (lambda f: f) if self.window_scope else compiled
-        self.wm_frame, self.wm_terms = per_frame(world_model_frame), per_frame(world_terms)
-        self.pol_frame, self.pol_track = per_frame(policy_frame), per_frame(tracking_terms)
+        one_graph = state_needs_grad if cfg.compile and not self.window_scope else (lambda f, at: f)
+        self.wm_frame, self.wm_terms = one_graph(per_frame(world_model_frame), 1), per_frame(world_terms)
+        self.pol_frame, self.pol_track = one_graph(per_frame(policy_frame), 2), per_frame(tracking_terms)
         self.wm_loss = compiled(world_model_loss) if self.window_scope else world_model_loss
         self.pol_rollout = compiled(policy_rollout) if self.window_scope else policy_rollout
         self.cuda_graphs = cfg.compile and mode == "reduce-overhead" and self.device.type == "cuda"

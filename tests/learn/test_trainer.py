@@ -150,6 +150,54 @@ def test_logging_does_not_change_what_a_run_learns(character: Character, referen
     assert state_equal(nets[0], nets[1])
 
 
+def test_state_needs_grad_hands_every_frame_a_contiguous_state_that_requires_grad():
+    """A window's first frame gets a recorded state (a strided slice, no grad): the wrapper hands the frame
+    a contiguous copy of the same numbers that requires grad; a predicted state (grad) goes through as it
+    is, and so does any state when autograd is off."""
+    from supertrack.learn.trainer import state_needs_grad
+    from supertrack.state import BodyState
+
+    seen = []
+    frame = state_needs_grad(lambda net, x, k: seen.append(x) or x, 1)
+    window = BodyState(*(torch.randn(4, 5, 3, 3) for _ in range(2)), torch.randn(4, 5, 3, 4), torch.randn(4, 5, 3, 3))
+    first = window[:, 0]
+    assert not first.pos.is_contiguous()
+    frame(None, first, None)
+    given = seen[-1]
+    for name in ("pos", "vel", "rot", "ang"):
+        a, b = getattr(given, name), getattr(first, name)
+        assert a.is_contiguous() and a.requires_grad and torch.equal(a.detach(), b)
+    later = first.map(lambda t: t.clone().requires_grad_())
+    frame(None, later, None)
+    assert seen[-1] is later
+    with torch.no_grad():
+        frame(None, first, None)
+    assert seen[-1] is first
+
+
+def test_frame_scope_compiles_each_networks_frame_once(character: Character, reference: Reference, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch):
+    """The default compile_scope=frame: each network's one-frame step is traced once (the first frame of a
+    window, from a recorded state, takes the same graph as the rest: a recompile is an error here). Dynamo's
+    eager backend stands in for inductor, so the test traces and guards as a run does but compiles nothing
+    (the window test above checks inductor's numbers)."""
+    compile_ = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda f, dynamic=None, mode=None: compile_(f, backend="eager",
+                                                                                   dynamic=dynamic))
+    cfg = tiny_config()
+    cfg.compile = True
+    torch._dynamo.reset()
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        with torch._dynamo.config.patch(error_on_recompile=True):
+            rows = train(tr, 3)
+        assert all(math.isfinite(v) for row in rows for v in row.values())
+    finally:
+        close(tr)
+        torch._dynamo.reset()
+
+
 def test_window_scope_compiles_each_rollout_whole_to_the_eager_losses(character: Character, reference: Reference,
                                                                      tmp_path: Path):
     """compile_scope=window: the trainer's world-model loss and policy rollout are each one compiled function
