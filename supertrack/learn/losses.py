@@ -140,38 +140,6 @@ def world_model_loss(model: WorldModel, win: Window, dt: float, frame=world_mode
     return terms(pred, sim[:, 1:]), pred
 
 
-@dataclass
-class RolloutOptions:
-    """Levers of the policy's imagined rollout, off by default (Algorithm 2 as the paper has it).
-
-    ``window_grad_cap``: the gradient flowing back into each frame's state is capped, window by
-    window, at this multiple of the batch's median window (0: off). ``survival``: add the ``dead``
-    term, the share of imagined frames after the character has "fallen" by a soft rule
-    (:func:`soft_alive`). ``keep_offsets``: a list that receives each frame's offsets with their
-    gradients retained, to read per-window gradient norms after ``backward``.
-    """
-
-    window_grad_cap: float = 0.0
-    survival: bool = False
-    keep_offsets: list | None = None
-
-
-def policy_loss(policy: Policy, model: WorldModel, win: Window, dt: float, sigma: float,
-                kin_targets, frame=policy_frame, options: RolloutOptions | None = None,
-                track=tracking_terms) -> dict[str, Tensor]:
-    """Algorithm 2: from the true ``S_0`` the policy acts through the (frozen) world model.
-
-    ``kin_targets(kin) -> (joint_rot, joint_vel)`` gives the kinematic joint rotations and
-    velocities of the window's kinematic states. Returns the six local terms and the two offset
-    regularisers (and ``dead`` with ``options.survival``). ``frame`` and ``track`` may be compiled
-    versions of :func:`policy_frame` and :func:`tracking_terms`. The noise is drawn frame by frame.
-    """
-    opt = options or RolloutOptions()
-    k_rot, k_vel = kin_targets(win.kin)  # [N, W, J, 4], [N, W, J, 3]
-    return policy_rollout(policy, model, win, k_rot, k_vel, dt, sigma, None, frame, track, opt.window_grad_cap,
-                          opt.survival, opt.keep_offsets)
-
-
 def frame_noise(k_vel: Tensor, sigma: float) -> Tensor:
     """One frame's noise on the offsets, ``[N, J, 3]`` for ``k_vel [N, W, J, 3]``."""
     return sigma * torch.randn(k_vel.shape[0], *k_vel.shape[2:], device=k_vel.device)
@@ -188,10 +156,20 @@ def policy_rollout(policy: Policy, model: WorldModel, win: Window, k_rot: Tensor
                    sigma: float, noise: Tensor | None = None, frame=policy_frame, track=tracking_terms,
                    window_grad_cap: float = 0.0, survival: bool = False,
                    keep_offsets: list | None = None) -> dict[str, Tensor]:
-    """The window of :func:`policy_loss` given its kinematic targets (``k_rot [N, W, J, 4]``, ``k_vel
-    [N, W, J, 3]``) and, optionally, its noise (``[W - 1, N, J, 3]``, :func:`policy_noise`; None:
-    ``sigma`` x a fresh draw each frame). With the noise given it is one pure function of its
-    tensors, which ``torch.compile`` can take whole (``compile_scope=window``)."""
+    """Algorithm 2: from the true ``S_0`` the policy acts through the (frozen) world model, given the
+    window's kinematic joint rotations and velocities (``k_rot [N, W, J, 4]``, ``k_vel [N, W, J, 3]``,
+    :func:`~supertrack.character.reference.joint_targets`) and, optionally, its noise (``[W - 1, N, J,
+    3]``, :func:`policy_noise`; None: ``sigma`` x a fresh draw each frame). Returns the tracking terms
+    (the six local ones, and the two drift terms on rough ground), the two offset regularisers, and
+    ``dead`` with ``survival``. ``frame`` and ``track`` may be compiled versions of
+    :func:`policy_frame` and :func:`tracking_terms`; with the noise given it is one pure function of its
+    tensors, which ``torch.compile`` can take whole (``compile_scope=window``).
+
+    The rollout's levers, off by default (Algorithm 2 as the paper has it): ``window_grad_cap``, the
+    gradient flowing back into each frame's state capped, window by window, at this multiple of the
+    batch's median window (0: off); ``survival``, the ``dead`` term, the share of imagined frames after
+    the character has "fallen" by a soft rule (:func:`soft_alive`); ``keep_offsets``, a list that
+    receives each frame's offsets with their gradients retained, for per-window gradient norms."""
     kin = win.kin
     w = kin.pos.shape[1]
     x = win.sim[:, 0]

@@ -15,9 +15,7 @@ from supertrack.learn.losses import (
     REG_TERMS,
     WORLD_TERMS,
     LossWeights,
-    RolloutOptions,
     cap_window_grads,
-    policy_loss,
     policy_noise,
     policy_reference_terms,
     policy_rollout,
@@ -70,6 +68,11 @@ def identity_targets(kin: BodyState) -> tuple[torch.Tensor, torch.Tensor]:
     return quat_identity((*lead, J)), torch.zeros(*lead, J, 3)
 
 
+def rollout(pol: Policy, wm: WorldModel, win: Window, sigma: float = 0.1, **levers) -> dict[str, torch.Tensor]:
+    """policy_rollout on ``win`` with identity kinematic targets, its noise drawn frame by frame."""
+    return policy_rollout(pol, wm, win, *identity_targets(win.kin), DT, sigma, **levers)
+
+
 def test_world_model_loss_is_zero_for_exact_predictions():
     """A model predicting zero acceleration on constant-velocity motion has all four terms ~0, and its predictions
     are the true S_1 .. S_{W-1}."""
@@ -91,15 +94,15 @@ def test_world_model_loss_is_positive_for_wrong_predictions():
         assert float(v) > 1e-4, k
 
 
-def test_policy_loss_terms_and_gradients_stop_at_the_frozen_world_model():
-    """policy_loss returns the 8 named terms, all finite; gradients reach the policy but not a world model
+def test_policy_rollout_terms_and_gradients_stop_at_the_frozen_world_model():
+    """policy_rollout returns the 8 named terms, all finite; gradients reach the policy but not a world model
     with requires_grad_(False)."""
     torch.manual_seed(0)
     wm = world_model(None)
     pol = Policy(B, J, NetConfig(2, 32), Normalizer.empty(16 * B + 3), torch.tensor([[1.0, 0, 0]] * J),
                  torch.zeros(J, dtype=torch.bool))
     wm.requires_grad_(False)
-    terms = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets)
+    terms = rollout(pol, wm, constant_velocity_window())
     assert list(terms) == [*POLICY_TERMS, *REG_TERMS]
     assert all(torch.isfinite(v) and v.dim() == 0 for v in terms.values())
     sum(terms.values()).backward()
@@ -110,14 +113,14 @@ def test_policy_loss_terms_and_gradients_stop_at_the_frozen_world_model():
     assert any(bool(g.abs().sum() > 0) for g in grads)
     # The first layer gets gradient through the world model, not just through the regularisers.
     pol.zero_grad(set_to_none=True)
-    terms = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets)
+    terms = rollout(pol, wm, constant_velocity_window())
     terms["lpos"].backward()
     assert float(pol.net[0].weight.grad.abs().sum()) > 0
 
 
 def test_policy_rollout_with_the_noise_drawn_first_is_the_loss_with_it_drawn_each_frame():
     """policy_rollout given policy_noise's whole-window draw takes the same noise, frame for frame, as
-    policy_loss drawing it frame by frame from the same seed: the same terms to the bit. policy_noise is
+    policy_rollout drawing it frame by frame from the same seed: the same terms to the bit. policy_noise is
     [W - 1, N, J, 3] at sigma's scale."""
     torch.manual_seed(0)
     wm = world_model(None).requires_grad_(False)
@@ -126,10 +129,10 @@ def test_policy_rollout_with_the_noise_drawn_first_is_the_loss_with_it_drawn_eac
     win = constant_velocity_window()
     n, w = win.kin.pos.shape[:2]
     torch.manual_seed(1)
-    per_frame = policy_loss(pol, wm, win, DT, 0.1, identity_targets)
+    per_frame = rollout(pol, wm, win)
     k_rot, k_vel = identity_targets(win.kin)
     torch.manual_seed(1)
-    frames = [0.1 * torch.randn(n, J, 3) for _ in range(w - 1)]  # what policy_loss drew, in its order
+    frames = [0.1 * torch.randn(n, J, 3) for _ in range(w - 1)]  # what the rollout drew, in its order
     torch.manual_seed(1)
     noise = policy_noise(k_vel, 0.1)
     assert noise.shape == (w - 1, n, J, 3)
@@ -248,8 +251,8 @@ def test_soft_alive_and_the_dead_term():
     wm = world_model(0.0).requires_grad_(False)
     pol = Policy(B, J, NetConfig(2, 32), Normalizer.empty(16 * B + 3), torch.tensor([[1.0, 0, 0]] * J),
                  torch.zeros(J, dtype=torch.bool))
-    assert "dead" not in policy_loss(pol, wm, win, DT, 0.1, identity_targets)
-    terms = policy_loss(pol, wm, win, DT, 0.1, identity_targets, options=RolloutOptions(survival=True))
+    assert "dead" not in rollout(pol, wm, win)
+    terms = rollout(pol, wm, win, survival=True)
     assert 0.0 <= float(terms["dead"].detach()) < 0.2
 
 
@@ -275,13 +278,11 @@ def test_rollout_keeps_per_window_offset_gradients():
                  torch.zeros(J, dtype=torch.bool))
     kept: list = []
     torch.manual_seed(1)
-    terms = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets,
-                        options=RolloutOptions(keep_offsets=kept))
+    terms = rollout(pol, wm, constant_velocity_window(), keep_offsets=kept)
     sum(terms.values()).backward()
     assert len(kept) == W - 1
     norms = window_grad_norms(kept)
     assert norms.shape == (N,) and bool((norms > 0).all())
     torch.manual_seed(1)
-    capped = policy_loss(pol, wm, constant_velocity_window(), DT, 0.1, identity_targets,
-                         options=RolloutOptions(window_grad_cap=1.0))
+    capped = rollout(pol, wm, constant_velocity_window(), window_grad_cap=1.0)
     assert float(sum(capped.values())) == pytest.approx(float(sum(terms.values())), rel=1e-6)

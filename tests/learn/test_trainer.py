@@ -556,7 +556,7 @@ def test_a_short_training_run_learns_to_track_better_than_plain_pd(character: Ch
     (by 13% on this seed; the gap grows slowly on the synthetic walk: 16% after 500 iterations)."""
     from supertrack.character.reference import joint_targets
     from supertrack.learn.buffer import Buffer
-    from supertrack.learn.losses import POLICY_TERMS, policy_loss
+    from supertrack.learn.losses import POLICY_TERMS, policy_rollout
 
     cfg = tiny_config()
     cfg.policy.window, cfg.policy.lr = 16, 1e-3
@@ -578,8 +578,8 @@ def test_a_short_training_run_learns_to_track_better_than_plain_pd(character: Ch
         def tracking(policy) -> float:
             torch.manual_seed(0)
             with torch.no_grad():
-                terms = policy_loss(policy, tr.models.world_model, win, tr.dt, 0.0,
-                                    lambda kin: joint_targets(character, kin))
+                terms = policy_rollout(policy, tr.models.world_model, win, *joint_targets(character, win.kin),
+                                       tr.dt, 0.0)
             return sum(tr.pol_weights.weights[k] * float(terms[k]) for k in POLICY_TERMS)
 
         zero = copy.deepcopy(tr.models.policy)
