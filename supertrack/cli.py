@@ -516,7 +516,7 @@ mocap bodies. On a 2-core CPU the walk's evaluation leaves plain PD's level betw
 minutes of training and was at 0.95 or more by 7.5 minutes in each of the eight seeds measured
 (docs/results.md, "Learning speed"); the demo's {args.minutes:g} minutes include the fetch and the
 compile (two minutes or so on a fresh machine), so on a slow machine its run can end short of that
-(earlier demos with 6 to 7 minutes of training: 0.75 and 0.88): train on from here (below).
+(earlier demos with 5.75 and 6.6 minutes of training: 0.75 and 0.88): train on from here (below).
 training.png shows the gym's curve, with exploration noise, which reads lower.
 Watch it live in a browser: supertrack view {out}   (then open http://localhost:8080)
 Train on from here with: supertrack train --out {out} --resume --minutes 15""")
