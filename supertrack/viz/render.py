@@ -9,6 +9,7 @@ that ``imageio-ffmpeg`` ships (``.mp4``) or Pillow (``.gif``).
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from supertrack.state import BodyState
 
 GHOST_RGBA = (0.35, 0.65, 1.0, 0.35)
 PREDICTION_RGBA = (1.0, 0.45, 0.2, 0.45)
+FOLLOW_TAU_S = 0.25  # the follow camera's time constant (seconds)
 _GRID = """<texture name="grid" type="2d" builtin="checker" rgb1=".32 .36 .4" rgb2=".26 .3 .34" width="300"
   height="300" mark="edge" markrgb=".6 .6 .6"/>
 <material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance=".1"/>"""
@@ -61,6 +63,22 @@ def viz_mjcf(character: Character, puppets: list[tuple[float, float, float, floa
     return ET.tostring(root, encoding="unicode")
 
 
+def follow_step(lookat: np.ndarray, vel: np.ndarray, target: np.ndarray, dt: float,
+                tau: float = FOLLOW_TAU_S) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the follow camera: its point ``lookat`` and that point's velocity ``vel`` (``[2]``, on
+    the ground) move towards ``target`` ``[2]`` over ``dt`` seconds (double exponential smoothing, with
+    time constant ``tau``). A target moving at a constant velocity is followed without lag (a plain
+    exponential average trails it by velocity x ``tau``), its sway is smoothed over ``tau``, and after
+    a gap of many ``tau`` (a strip's moments, seconds apart) the camera is on the target. Returns the
+    new ``(lookat, vel)``."""
+    if dt <= 0:
+        raise ValueError(f"dt must be positive (got {dt})")
+    a = 1.0 - math.exp(-dt / tau)
+    predicted = lookat + vel * dt
+    new = predicted + a * (target - predicted)
+    return new, vel + a * ((new - lookat) / dt - vel)
+
+
 class Scene:
     """A renderer for one character and its puppets; ``frame(...)`` returns an RGB image."""
 
@@ -82,7 +100,9 @@ class Scene:
         self.camera.distance = 3.2
         self.camera.elevation = -12.0
         self.camera.azimuth = 120.0
-        self._lookat: np.ndarray | None = None
+        self._lookat: np.ndarray | None = None  # [2] the follow camera's point on the ground
+        self._lookat_vel = np.zeros(2)  # [2] its velocity (m/s)
+        self._t: float | None = None  # the time of the last frame drawn (s)
 
     def set_puppet(self, k: int, state: BodyState) -> None:
         """Put puppet ``k`` at body states ``[B]`` (``pos [B, 3]``, ``rot [B, 4]``)."""
@@ -90,22 +110,32 @@ class Scene:
         self.data.mocap_pos[rows] = state.pos.detach().double().cpu().numpy()
         self.data.mocap_quat[rows] = state.rot.detach().double().cpu().numpy()
 
-    def frame(self, qpos: np.ndarray | None, caption: str = "", follow: np.ndarray | None = None) -> np.ndarray:
+    def frame(self, qpos: np.ndarray | None, caption: str = "", follow: np.ndarray | None = None,
+              t: float | None = None) -> np.ndarray:
         """Render the simulated character at ``qpos`` (or hidden far away if None; with the scene's boxes,
-        their coordinates follow the character's). ``[H, W, 3]`` uint8."""
+        their coordinates follow the character's). The camera looks at ``follow`` (default: the root
+        body), smoothed in time (:func:`follow_step`) from the frame before when ``t`` (seconds) is later
+        than that frame's, else straight at it. ``[H, W, 3]`` uint8."""
         if qpos is None:
             self.data.qpos[:] = self.model.qpos0
             self.data.qpos[2] = -50.0
         else:
             self.data.qpos[: len(qpos)] = qpos
         mujoco.mj_kinematics(self.model, self.data)
-        target = follow if follow is not None else self.data.xpos[1]
-        target = np.array([target[0], target[1], 0.9])
-        self._lookat = target if self._lookat is None else 0.9 * self._lookat + 0.1 * target
-        self.camera.lookat[:] = self._lookat
+        target = np.array(follow if follow is not None else self.data.xpos[1], dtype=float)[:2]
+        if self._lookat is None or t is None or self._t is None or t <= self._t:
+            self._lookat, self._lookat_vel = target, np.zeros(2)
+        else:
+            self._lookat, self._lookat_vel = follow_step(self._lookat, self._lookat_vel, target, t - self._t)
+        self._t = t
+        self.camera.lookat[:] = (*self._lookat, 0.9)
         self.renderer.update_scene(self.data, self.camera)
         img = self.renderer.render()
         return _caption(img, caption) if caption else img
+
+    def cut(self) -> None:
+        """The next frame looks straight at its target (after the character is moved elsewhere)."""
+        self._lookat = None
 
     def close(self) -> None:
         self.renderer.close()

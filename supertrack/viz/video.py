@@ -111,10 +111,12 @@ def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: in
         _act(run, shard)
         if i in want:
             scene.set_puppet(0, shard.kinematic(0).kin[0])
-            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap)"))
+            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap)",
+                                      t=(i + 1) / fps))
         ref = run.reference
         if not bool(ref.cyclic[c]) and int(shard.t[0]) >= int(ref.clip_len[c]) - 1:
             shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))
+            scene.cut()
         if progress is not None and (i + 1) % int(5 * fps) == 0:
             progress(f"  {(i + 1) / fps:.0f} s rendered")
 
@@ -138,7 +140,7 @@ def render_steered(live, out: str | Path, seconds: float, player, width: int = 6
                 scene.set_puppet(0, live.reference.now.kin[0])
                 label = (f"steered: {float(vel.norm()):.1f} m/s towards {math.degrees(float(facing)):4.0f} deg   "
                          f"t = {(i + 1) / live.fps:5.2f} s   falls {live.falls}   (ghost: the controller)")
-                frames.append(scene.frame(_qpos(live.shard), label))
+                frames.append(scene.frame(_qpos(live.shard), label, t=(i + 1) / live.fps))
             if progress is not None and (i + 1) % int(5 * live.fps) == 0:
                 progress(f"  {(i + 1) / live.fps:.0f} s rendered, {live.falls} falls")
     return write_video(frames, out, live.fps / every)
@@ -168,7 +170,7 @@ def render_world_model(run: Run, out: str | Path, frames_ahead: int = 32, warmup
     for k, (q, p) in enumerate(zip(sims, preds, strict=True)):
         scene.set_puppet(0, p)
         images.append(scene.frame(q, f"frame {k:2d}/{frames_ahead}   solid: simulation   orange: world model",
-                                  follow=p.pos[0].numpy()))
+                                  follow=p.pos[0].numpy(), t=k * dt))
     scene.close()
     if Path(out).suffix.lower() == ".png":
         return write_strip([images[i] for i in np.linspace(0, frames_ahead, 4).round().astype(int)], out)

@@ -11,7 +11,7 @@ from supertrack.character.from_skeleton import build_from_skeleton
 from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import build_reference
 from supertrack.errors import SupertrackError
-from supertrack.viz.render import Scene, viz_mjcf, write_video
+from supertrack.viz.render import Scene, follow_step, viz_mjcf, write_video
 
 
 @pytest.fixture
@@ -41,6 +41,41 @@ def _frames(character, ref, n: int) -> list[np.ndarray]:
         out.append(scene.frame(qpos[f].numpy(), f"t = {f / 60:.2f} s"))
     scene.close()
     return out
+
+
+def test_the_follow_camera_keeps_up_with_a_walk_and_is_on_a_far_moment():
+    """A walker at 1.3 m/s drawn 30 times a second: after 3 s the camera is on it within 5 mm (an
+    average of 0.9 x the frame before and 0.1 x the target trailed it by 0.39 m). 3.5 s after the frame before
+    (a strip's next moment) it is on the target; a still target keeps it still; time must move forward."""
+    v, dt = np.array([1.3, 0.0]), 1 / 30
+    lookat, vel = np.zeros(2), np.zeros(2)
+    for k in range(1, 91):
+        lookat, vel = follow_step(lookat, vel, v * k * dt, dt)
+    assert np.abs(lookat - v * 90 * dt).max() < 5e-3
+    far, _ = follow_step(np.zeros(2), np.zeros(2), np.array([4.0, -2.0]), 3.5)
+    np.testing.assert_allclose(far, [4.0, -2.0], atol=1e-4)
+    still, still_vel = follow_step(np.array([1.0, 2.0]), np.zeros(2), np.array([1.0, 2.0]), dt)
+    np.testing.assert_allclose(still, [1.0, 2.0])
+    np.testing.assert_allclose(still_vel, 0.0)
+    with pytest.raises(ValueError, match="dt must be positive"):
+        follow_step(lookat, vel, lookat, 0.0)
+
+
+def test_a_strips_moments_are_centred_on_the_character(scene_parts):
+    """Frames seconds apart with the character 3 m further on (``render --at 1,4``): the camera looks at
+    its root in both, not at a point still trailing from the first."""
+    character, ref = scene_parts
+    kin = Kinematics(character)
+    qpos, _ = kin.joint_coordinates(ref.state[:1, 0].map(torch.Tensor.double), ref.joint_rot[:1].double(),
+                                    ref.joint_vel[:1].double())
+    scene = Scene(character, 1, 160, 120)
+    q = qpos[0].numpy().copy()
+    scene.frame(q, t=1.0)
+    np.testing.assert_allclose(scene.camera.lookat[:2], scene.data.xpos[1][:2], atol=1e-6)
+    q[0] += 3.0
+    scene.frame(q, t=4.0)
+    np.testing.assert_allclose(scene.camera.lookat[:2], scene.data.xpos[1][:2], atol=1e-3)
+    scene.close()
 
 
 def test_frames_are_rgb_and_not_blank(scene_parts):
