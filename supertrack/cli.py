@@ -254,7 +254,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
         ref, policy, name = build_reference(db.clips, char, db.weights), zero_policy, "zero"
         gym_cfg, tags = _with_world(GymConfig(), args), db.tags
     else:
-        run = open_run(args.run, args.data, getattr(args, "checkpoint", None), world=_world_changes(args))
+        run = open_run(args.run, args.data, getattr(args, "checkpoint", None), world=_world_changes(args),
+                       average=not args.raw_policy)
         char, ref, gym_cfg, note, tags = run.character, run.reference, run.config.gym, run.data_note, run.tags
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
     if note:
@@ -620,7 +621,7 @@ def cmd_bench_learning(args: argparse.Namespace) -> None:
     out = args.out or f"runs/learning_{_slug(args.data)}_{args.minutes:g}min"
     result = bench_learning(args.data, args.minutes, args.seeds, out, args.set, args.preset, args.snapshot_minutes,
                             args.episodes, args.max_seconds, args.first_seed, method=args.method,
-                            progress=lambda m: print(m, flush=True))
+                            raw_policy=args.raw_policy, progress=lambda m: print(m, flush=True))
     for name, s in result["per_seed"].items():
         curve = ", ".join(f"{p['minutes']:.1f} min {p['normalized_episode_length']:.3f}" for p in s["curve"])
         best = (f"; best.pt (training curve {s['best']['training_curve']:.3f} at {s['best']['minutes']:.1f} min) "
@@ -683,6 +684,9 @@ def _add_learning_parser(bench) -> None:
                     help="train SuperTrack (`train`) or the PPO baseline (`baseline ppo`) (default supertrack)")
     bl.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting (repeatable)")
     bl.add_argument("--snapshot-minutes", type=float, default=2.5, help="minutes between snapshots (default 2.5)")
+    bl.add_argument("--raw-policy", action="store_true",
+                    help="evaluate the trained weights, not the average of a run with policy.ema (into evals_raw/ "
+                         "and learning_raw.json: run again on trained seeds, it compares the two on the same runs)")
     bl.set_defaults(fn=cmd_bench_learning)
 
 
@@ -978,6 +982,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", default=None,
                     help="evaluate this checkpoint of the run instead of its last: best (RUN/best.pt, kept when "
                          "the training curve peaked), a file in RUN/snapshots/, or a path")
+    ev.add_argument("--raw-policy", action="store_true",
+                    help="a run trained with policy.ema is evaluated with its average of the policy's weights; this "
+                         "evaluates the trained weights themselves (as the same run without the average)")
     _add_world_args(ev, "the run's own")
     ev.add_argument("--no-drift-end", action="store_true",
                     help="on rough ground, end episodes by falls only, not also when the root has drifted 1 m or "

@@ -16,6 +16,11 @@ never reused as if it were current.
 
 ``method="ppo"`` does the same with ``supertrack baseline ppo`` (its one configuration, Table 3,
 with ``--set``; no preset): the PPO arms of an experiment get the same snapshots and evaluations.
+
+A run trained with ``policy.ema`` is evaluated with its average of the policy's weights, as ``eval``
+does; ``raw_policy=True`` evaluates the trained weights instead (``eval --raw-policy``, into
+``evals_raw/`` and ``learning_raw.json``). The average does not change what is trained, so the
+benchmark run twice on the same folder, with and without it, compares the two on the same seeds.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ THRESHOLDS = (0.5, 0.95)
 HIGHER_IS_BETTER = ("normalized_episode_length", "survival_10s", "survival_60s")
 LOWER_IS_BETTER = ("pos_err_l_m", "rot_err_rad")
 METHODS = ("supertrack", "ppo")
+EVALS = {False: "evals", True: "evals_raw"}  # a run's evaluations: of what eval loads, of the trained weights
 
 
 def figures(ev: dict) -> dict:
@@ -107,8 +113,8 @@ def _points(run: Path) -> list[tuple[str, float]]:
 
 
 def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_seconds: float, progress,
-              parallel: int = 2) -> list[dict]:
-    evals = run / "evals"
+              parallel: int = 2, raw_policy: bool = False) -> list[dict]:
+    evals = run / EVALS[raw_policy]
     evals.mkdir(exist_ok=True)
     results: dict[str, dict] = {}
     todo = []
@@ -123,7 +129,7 @@ def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_sec
         procs = []
         for name, minutes, cached in batch:
             cmd = _cli("eval", str(run), "--checkpoint", name, "--episodes", str(episodes), "--max-seconds",
-                       str(max_seconds), "--no-plots", "--json")
+                       str(max_seconds), "--no-plots", "--json", *(("--raw-policy",) if raw_policy else ()))
             progress(f"[{run.name} eval {minutes:.1f} min] {' '.join(cmd[2:])}")
             procs.append((name, cached, _start(cmd)))
         for name, cached, proc in procs:
@@ -136,7 +142,7 @@ def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_sec
 def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets: list[str] | None = None,
                    preset: str = "cpu", snapshot_minutes: float = 2.5, episodes: int = 32,
                    max_seconds: float = 60.0, first_seed: int = 0, method: str = "supertrack",
-                   progress=print) -> dict:
+                   raw_policy: bool = False, progress=print) -> dict:
     """Train ``seeds`` seeds for ``minutes`` each and evaluate every snapshot; see the module doc."""
     if seeds < 1 or minutes <= 0 or snapshot_minutes <= 0:
         raise SupertrackError("bench learning needs --seeds >= 1, --minutes > 0 and --snapshot-minutes > 0")
@@ -176,16 +182,18 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
                 progress(f"[seed{seed}] {run} holds {done:.2f} of the {minutes:g} min: continuing it (--resume)")
                 _keep_as_snapshot(run, done)
                 for stale in ("checkpoint.json", "best.json"):  # the evaluations of networks about to change
-                    (run / "evals" / stale).unlink(missing_ok=True)
+                    for evals in EVALS.values():
+                        (run / evals / stale).unlink(missing_ok=True)
                 cmd = _cli(*trainer, "--out", str(run), "--resume", "--minutes", f"{minutes - done:.4f}", "--json")
             progress(f"[seed{seed}] {' '.join(cmd[2:])}")
             _stream(_start(cmd), f"[seed{seed}]", progress)
         iterations[f"seed{seed}"] = int(checkpoint.load(run / checkpoint.CHECKPOINT)["iteration"])
-        curves[f"seed{seed}"] = _evaluate(run, _points(run), episodes, max_seconds, progress)
+        curves[f"seed{seed}"] = _evaluate(run, _points(run), episodes, max_seconds, progress, raw_policy=raw_policy)
         best = run / checkpoint.BEST
         if best.exists():
             kept = checkpoint.load(best)
-            point = _evaluate(run, [(str(best), float(kept["minutes"]))], episodes, max_seconds, progress)[0]
+            point = _evaluate(run, [(str(best), float(kept["minutes"]))], episodes, max_seconds, progress,
+                              raw_policy=raw_policy)[0]
             bests[f"seed{seed}"] = {**point, "training_curve": round(float(kept["normalized_episode_length"]), 4)}
 
     per_seed = {}
@@ -196,12 +204,14 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
     reached = {t: [s[f"minutes_to_{t}"] for s in per_seed.values()] for t in THRESHOLDS}
     from supertrack.eval.plots import plot_learning
 
-    title = f"{data}, " + ("PPO" if ppo else f"preset {preset}") + (f", {' '.join(sets)}" if sets else "")
-    png = plot_learning(curves, out / "learning.png", title)
+    title = (f"{data}, " + ("PPO" if ppo else f"preset {preset}") + (f", {' '.join(sets)}" if sets else "")
+             + (", trained weights (not their average)" if raw_policy else ""))
+    stem = "learning_raw" if raw_policy else "learning"
+    png = plot_learning(curves, out / f"{stem}.png", title)
     result = {
         "benchmark": "learning", "method": method, "data": data, "preset": None if ppo else preset, "sets": sets,
         "minutes": minutes, "seeds": seeds,
-        "eval": {"episodes": episodes, "max_seconds": max_seconds, "deterministic": True},
+        "eval": {"episodes": episodes, "max_seconds": max_seconds, "deterministic": True, "raw_policy": raw_policy},
         "per_seed": per_seed,
         "summary": summarise(curves, snapshot_minutes),
         **{f"minutes_to_{t}_median": _median_or_none(v) for t, v in reached.items()},
@@ -209,7 +219,7 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
         "learning_png": str(png),
         **machine_info(os.cpu_count() or 1),
     }
-    (out / "learning.json").write_text(json.dumps(result, indent=1))
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
     return result
 
 

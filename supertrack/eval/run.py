@@ -54,12 +54,13 @@ class Run:
 
 
 def open_run(path: str | Path, data: str | list[str] | None = None, weights: str | Path | None = None,
-             world: dict[str, dict] | None = None) -> Run:
+             world: dict[str, dict] | None = None, average: bool = True) -> Run:
     """Load ``path`` (a run folder). ``data`` replaces the run's own data spec for the reference;
     ``weights`` names another checkpoint of the run (a file in ``snapshots/``, or a path) to load
     instead of its last one. Where the run kept an average of its policy's weights
-    (``policy.ema``), that average is the policy. ``world`` changes the ground and boxes it is run
-    with (``{"terrain": {"amplitude": 0.1}, "boxes": {"mass": 5}}``; :meth:`Run.set_world`)."""
+    (``policy.ema``), that average is the policy, unless ``average`` is False (the trained weights
+    themselves, what the same run without the average would have). ``world`` changes the ground and
+    boxes it is run with (``{"terrain": {"amplitude": 0.1}, "boxes": {"mass": 5}}``; :meth:`Run.set_world`)."""
     path = Path(path)
     if not (path / "config.yaml").exists() or not (path / checkpoint.CHECKPOINT).exists():
         raise SupertrackError(f"{path} is not a run folder (needs config.yaml and {checkpoint.CHECKPOINT})")
@@ -85,7 +86,7 @@ def open_run(path: str | Path, data: str | list[str] | None = None, weights: str
         models.world_model.load_state_dict(state["world_model"])
         models.world_model.eval()
         algorithm = "supertrack"
-    models.policy.load_state_dict(state.get("policy_ema", state["policy"]))
+    models.policy.load_state_dict(state["policy_ema"] if average and "policy_ema" in state else state["policy"])
     models.policy.eval()
     run = Run(path, cfg, character, reference, models, int(state["iteration"]), int(state["samples"]), algorithm,
               note, db.tags)

@@ -57,7 +57,7 @@ class FakeProcess:
             st = torch.load(path)
             minutes = st.get("minutes", st.get("seconds", 0) / 60)
             seed = int(run.name.removeprefix("seed"))
-            nel = min(1.0, minutes * (seed + 1) / 4)
+            nel = min(1.0, minutes * (seed + 1) / 4) / (2 if "--raw-policy" in args else 1)
             survival = {"10s": nel, "60s": nel / 2}
             if float(args[args.index("--max-seconds") + 1]) < 60:
                 del survival["60s"]
@@ -115,6 +115,32 @@ def test_finished_seeds_and_evaluations_are_not_run_again(calls: list[list[str]]
     assert [c[3] for c in calls] == ["train", "eval", "eval", "eval"]  # only seed1: a snapshot, the last, best.pt
     assert any("already trained" in m for m in messages)
     assert set(again["per_seed"]) == {"seed0", "seed1"}
+
+
+def test_the_trained_weights_are_evaluated_beside_the_average_on_the_same_runs(calls: list[list[str]],
+                                                                                tmp_path: Path):
+    """raw_policy on a benchmark already run: nothing trains again, every snapshot, the last checkpoint and best.pt
+    are evaluated with `eval --raw-policy` into evals_raw/ and learning_raw.json; the average's evaluations and
+    learning.json stay as they were."""
+    sets = ["policy.ema=0.995"]
+    avg = bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, sets=sets, snapshot_minutes=1, progress=lambda m: None)
+    before = (tmp_path / "learning.json").read_text()
+    calls.clear()
+    raw = bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, sets=sets, snapshot_minutes=1, raw_policy=True,
+                            progress=lambda m: None)
+    assert [c[3] for c in calls] == ["eval"] * 3 and all("--raw-policy" in c for c in calls)
+    seed0 = tmp_path / "seed0"
+    names = {d: sorted(p.name for p in (seed0 / d).iterdir()) for d in ("evals", "evals_raw")}
+    assert names["evals_raw"] == names["evals"] and len(names["evals"]) == 3
+    for a, r in zip(avg["per_seed"]["seed0"]["curve"], raw["per_seed"]["seed0"]["curve"], strict=True):
+        assert r["normalized_episode_length"] == pytest.approx(a["normalized_episode_length"] / 2)
+    assert (tmp_path / "learning.json").read_text() == before
+    saved = json.loads((tmp_path / "learning_raw.json").read_text())
+    assert saved["eval"]["raw_policy"] is True and Path(saved["learning_png"]).name == "learning_raw.png"
+    calls.clear()
+    bl.bench_learning("deepmimic:walk", 2, 1, tmp_path, sets=sets, snapshot_minutes=1, raw_policy=True,
+                      progress=lambda m: None)
+    assert calls == []  # both sets of evaluations are kept
 
 
 def test_a_shorter_training_is_continued_up_to_the_budget(calls: list[list[str]], tmp_path: Path):

@@ -479,6 +479,21 @@ def test_policy_weight_average_is_kept_saved_and_restored(character: Character, 
         close(plain)
 
 
+def test_the_weight_average_does_not_change_what_a_run_learns(character: Character, reference: Reference,
+                                                              tmp_path: Path):
+    """The same 30 iterations with and without policy.ema train the same networks to the bit: the average only
+    follows the trained weights, so one run evaluated both ways (``eval --raw-policy``) compares the two."""
+    nets = []
+    for ema in (0.0, 0.995):
+        cfg = tiny_config()
+        cfg.policy.ema, cfg.log_every_s = ema, 1e9
+        tr = make_trainer(character, reference, tmp_path / f"ema{ema:g}", cfg=cfg)
+        tr.run(iterations=30)
+        nets.append((snapshot(tr.models.world_model), snapshot(tr.models.policy)))
+    assert state_equal(nets[0], nets[1])
+    assert not state_equal(snapshot(tr.policy_ema), nets[1][1])  # the average is not the trained weights
+
+
 def test_diagnostics_say_what_tells_the_causes_apart(character: Character, reference: Reference, tmp_path: Path):
     """After a few iterations the diagnostics hold finite step factors (1 for Adam, RAdam's rectification for
     RAdam), gradient norms before clipping, per-window gradient norms (max >= median), the world model's error on

@@ -1,0 +1,39 @@
+"""Opening a run folder: which policy weights a run with an average of them (policy.ema) is evaluated with."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import synthetic_clip
+
+from supertrack.cli import main
+from supertrack.eval.run import open_run
+from supertrack.learn import checkpoint
+from supertrack.mocap.bvh import write_bvh
+
+TINY = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32", "policy.net.units=32",
+        "world_model.batch=16", "policy.batch=8", "policy.window=8", "min_buffer_frames=200"]
+
+
+def test_a_run_with_a_weight_average_is_evaluated_with_it_or_with_the_trained_weights(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """A run trained with policy.ema opens with the average as its policy; average=False (`eval --raw-policy`)
+    opens the trained weights, the checkpoint's ``policy``; the two differ after a few steps."""
+    take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(take), "--iterations", "3", "--out", str(run),
+                 *[a for s in [*TINY, "policy.ema=0.5"] for a in ("--set", s)]]) == 0
+    state = checkpoint.load(run / checkpoint.CHECKPOINT)
+    averaged = open_run(run).models.policy.state_dict()
+    trained = open_run(run, average=False).models.policy.state_dict()
+    assert all(torch.equal(averaged[k], state["policy_ema"][k]) for k in averaged)
+    assert all(torch.equal(trained[k], state["policy"][k]) for k in trained)
+    assert any(not torch.equal(averaged[k], trained[k]) for k in averaged)
+    capsys.readouterr()
+    assert main(["eval", str(run), "--raw-policy", "--episodes", "2", "--max-seconds", "1", "--no-plots",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert 0 < res["normalized_episode_length"] <= 1
