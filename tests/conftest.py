@@ -170,6 +170,11 @@ def clip() -> Clip:
     return synthetic_clip()
 
 
+# `--set`s that make `supertrack train` a tiny run of seconds (for tests that train through the CLI).
+TINY_TRAIN = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32",
+              "policy.net.units=32", "world_model.batch=16", "policy.batch=8", "policy.window=8",
+              "min_buffer_frames=200"]
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")  # for the viewer's page tests
 
 

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import chain_bvh_text
+from conftest import TINY_TRAIN, chain_bvh_text
 
 from supertrack.cli import main
 from supertrack.learn.config import load_yaml
@@ -119,9 +119,6 @@ def test_inspect_json_of_a_synthetic_bvh(tmp_path: Path, capsys: pytest.CaptureF
 
 
 LAFAN1 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lafan1"
-TINY_TRAIN = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32",
-              "policy.net.units=32", "world_model.batch=16", "policy.batch=8", "policy.window=8",
-              "min_buffer_frames=200"]
 
 
 @pytest.mark.skipif(not LAFAN1.exists(), reason="needs the shared LaFAN1 takes")

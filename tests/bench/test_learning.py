@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_TRAIN
 
 from supertrack.baseline import config as ppo_config
 from supertrack.bench import compare as cmp
@@ -235,9 +236,7 @@ def test_train_keeps_snapshots_that_eval_takes(tmp_path: Path, monkeypatch: pyte
 
     monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(SHARED_DATA / "deepmimic"))
     run = tmp_path / "run"
-    small = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32",
-             "policy.net.units=32", "world_model.batch=16", "policy.batch=8", "policy.window=8",
-             "min_buffer_frames=200", "snapshot_every_s=0.01"]
+    small = [*TINY_TRAIN, "snapshot_every_s=0.01"]
     assert main(["train", "--data", "deepmimic:walk", "--iterations", "3", "--out", str(run),
                  *[a for s in small for a in ("--set", s)]]) == 0
     snaps = sorted(p.name for p in (run / "snapshots").glob("*.pt"))

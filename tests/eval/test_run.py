@@ -7,15 +7,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import synthetic_clip
+from conftest import TINY_TRAIN, synthetic_clip
 
 from supertrack.cli import main
 from supertrack.eval.run import open_run
 from supertrack.learn import checkpoint
 from supertrack.mocap.bvh import write_bvh
-
-TINY = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32", "policy.net.units=32",
-        "world_model.batch=16", "policy.batch=8", "policy.window=8", "min_buffer_frames=200"]
 
 
 def test_a_run_with_a_weight_average_is_evaluated_with_it_or_with_the_trained_weights(
@@ -25,7 +22,7 @@ def test_a_run_with_a_weight_average_is_evaluated_with_it_or_with_the_trained_we
     take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
     run = tmp_path / "run"
     assert main(["train", "--data", str(take), "--iterations", "3", "--out", str(run),
-                 *[a for s in [*TINY, "policy.ema=0.5"] for a in ("--set", s)]]) == 0
+                 *[a for s in [*TINY_TRAIN, "policy.ema=0.5"] for a in ("--set", s)]]) == 0
     state = checkpoint.load(run / checkpoint.CHECKPOINT)
     averaged = open_run(run).models.policy.state_dict()
     trained = open_run(run, average=False).models.policy.state_dict()

@@ -93,15 +93,13 @@ def test_the_video_model_draws_the_boxes_and_only_the_characters_puppets(charact
 def test_eval_and_bench_boxes_from_the_command_line(tmp_path: Path, capsys):
     """eval --boxes records the boxes and names its plot after them; bench boxes writes one line a run with a
     figure per mass, and refuses masses out of order; a negative mass is one clear error."""
-    from conftest import synthetic_clip
+    from conftest import TINY_TRAIN, synthetic_clip
 
     from supertrack.mocap.bvh import write_bvh
 
     take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
     run = tmp_path / "run"
-    tiny = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32",
-            "policy.net.units=32", "world_model.batch=16", "policy.batch=8", "policy.window=8",
-            "min_buffer_frames=200"]
+    tiny = TINY_TRAIN
     assert main(["train", "--data", str(take), "--iterations", "2", "--out", str(run),
                  *[a for s in tiny for a in ("--set", s)]]) == 0
     capsys.readouterr()

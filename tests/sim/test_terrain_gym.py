@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from conftest import synthetic_clip
+from conftest import TINY_TRAIN, synthetic_clip
 
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
@@ -83,9 +83,7 @@ def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, c
 
     take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
     run = tmp_path / "run"
-    tiny = ["compile=false", "gym.compile=false", "gym.characters=8", "world_model.net.units=32",
-            "policy.net.units=32", "world_model.batch=16", "policy.batch=8", "policy.window=8",
-            "min_buffer_frames=200", "gym.terrain.size=8", "gym.terrain.tiles=3"]
+    tiny = [*TINY_TRAIN, "gym.terrain.size=8", "gym.terrain.tiles=3"]
     assert main(["train", "--data", str(take), "--iterations", "2", "--out", str(run), "--terrain", "rough",
                  "--terrain-amplitude", "0.03", *[a for s in tiny for a in ("--set", s)]]) == 0
     terrain = load_yaml(run / "config.yaml").gym.terrain
