@@ -20,7 +20,7 @@ clips by their sampling weights (their durations, unless the data says otherwise
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 
@@ -29,7 +29,7 @@ from supertrack.character.reference import Reference, joint_targets
 from supertrack.learn.features import local
 from supertrack.math.quat import quat_angle
 from supertrack.sim.shard import GymShard
-from supertrack.sim.step import GymConfig, Policy, has_failed
+from supertrack.sim.step import GymConfig, Policy, for_watching, has_failed
 from supertrack.state import BodyState
 
 SURVIVAL_TIMES_S = (5, 10, 30, 60)
@@ -53,7 +53,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     """Run the evaluation episodes; returns the JSON-ready figures (see the module docstring).
     ``perturb(frame, shard)``, if given, is called before each control step (a push, say)."""
     n = cfg.episodes
-    shard = GymShard(character, reference, replace(gym_cfg, max_frames=0, compile=False), n, seed=cfg.seed)
+    shard = GymShard(character, reference, for_watching(gym_cfg), n, seed=cfg.seed)
     fps = reference.fps
     frames = int(round(cfg.max_seconds * fps))
     alive = torch.ones(n, dtype=torch.bool)

@@ -30,9 +30,22 @@ from supertrack.character.kinematics import Kinematics
 from supertrack.character.reference import KinematicFrame, Reference
 from supertrack.errors import SupertrackError
 from supertrack.sim.boxes import throw, throw_angles, with_boxes
-from supertrack.sim.step import START_POOL, Ends, GymConfig, Placement, Policy, StepMaths, Targets, zero_policy
+from supertrack.sim.step import (
+    START_POOL,
+    Ends,
+    GymConfig,
+    Placement,
+    Policy,
+    StepMaths,
+    Targets,
+    frames_before,
+    zero_policy,
+)
 from supertrack.sim.terrain import with_terrain
 from supertrack.state import BodyState, FrameLayout
+
+FALL_MEMORY = 256  # falls a shard remembers for starts before them (GymConfig.fall_starts)
+FALL_POOL = 64  # starts before falls drawn and placed at a time
 
 
 @dataclass
@@ -104,6 +117,49 @@ class Tail:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
+class _Starts:
+    """Starts drawn and placed ``size`` at a time (one batched placement; a step resets only a few
+    characters), then handed out in order: ``take(count, draw)``, where ``draw(m)`` gives ``m`` new
+    ``(clip [m], frame [m], Placement)``."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.items: tuple[Tensor, Tensor, Placement] | None = None
+        self.at = 0
+
+    def take(self, count: int, draw: Callable[[int], tuple[Tensor, Tensor, Placement]]
+             ) -> tuple[Tensor, Tensor, Placement]:
+        if self.items is None or self.at + count > self.items[0].numel():
+            self.items, self.at = draw(max(self.size, count)), 0
+        rows, self.at = slice(self.at, self.at + count), self.at + count
+        clip, frame, placed = self.items
+        return clip[rows], frame[rows], placed[rows]
+
+
+class RecentFalls:
+    """A shard's last ``size`` falls, each as the ``(clip, frame)`` of the reference it fell on: where
+    ``GymConfig.fall_starts`` starts characters again, a little before."""
+
+    def __init__(self, size: int = FALL_MEMORY):
+        self.clip = torch.zeros(size, dtype=torch.long)
+        self.frame = torch.zeros(size, dtype=torch.long)
+        self.added = 0
+
+    def __len__(self) -> int:
+        return min(self.added, self.clip.numel())
+
+    def add(self, clip: Tensor, frame: Tensor) -> None:
+        """Remember falls ``(clip [K], frame [K])``, the oldest forgotten first."""
+        at = (self.added + torch.arange(clip.numel())) % self.clip.numel()
+        self.clip[at], self.frame[at] = clip, frame
+        self.added += clip.numel()
+
+    def draw(self, count: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """``count`` of the remembered falls, uniformly with replacement."""
+        pick = torch.randint(len(self), (count,), generator=generator)
+        return self.clip[pick], self.frame[pick]
+
+
 @dataclass
 class _Slots:
     """Per-character episode recordings: ``rows [N, max_len, width]``, one packed frame a row
@@ -173,7 +229,9 @@ class GymShard:
         self._control = np.zeros((n, self.cfg.substeps, self.ncontrol))
         self._kd_dof = np.asarray(base.dof_damping[:nv], dtype=np.float64).copy()  # kd per character dof
         self.gen = torch.Generator().manual_seed(seed)
-        self._pool, self._pool_at = (torch.zeros(0, dtype=torch.long),) * 2 + ((),), 0  # see _take_starts
+        self._uniform = _Starts(START_POOL)  # see _take_starts
+        self._before_falls = _Starts(FALL_POOL)
+        self.falls = RecentFalls()
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
         self.done = self.failed = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
@@ -194,21 +252,37 @@ class GymShard:
 
     # -- set-up ------------------------------------------------------------------------------
     def _take_starts(self, count: int) -> tuple[Tensor, Tensor, Placement]:
-        """The next ``count`` random starts: ``clip [count]``, ``frame [count]`` (clips drawn by
-        weight, frames uniform) and their placements (as :meth:`StepMaths.place` returns them).
+        """The next ``count`` random starts: ``clip [count]``, ``frame [count]`` and their placements
+        (as :meth:`StepMaths.place` returns them). Clips are drawn by weight and frames uniformly; with
+        ``fall_starts``, that share of them (drawn anew for each start) is instead up to
+        ``fall_starts_s`` seconds (uniformly) before one of the shard's remembered falls.
 
-        Starts are drawn ``START_POOL`` at a time and placed in one batch (a step resets only a few
-        characters), then handed out in order.
+        Each kind is drawn and placed a pool at a time (``START_POOL`` uniform starts, ``FALL_POOL``
+        starts before falls, so that those follow the falls of the last few iterations).
         """
-        if self._pool_at + count > self._pool[0].numel():
-            ref, m = self.ref, max(START_POOL, count)
-            clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
-            last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
-            frame = (torch.rand(m, generator=self.gen) * last).long()
-            self._pool, self._pool_at = (clip, frame, self.maths.place(clip, frame)), 0
-        rows, self._pool_at = slice(self._pool_at, self._pool_at + count), self._pool_at + count
-        clip, frame, placed = self._pool
-        return clip[rows], frame[rows], placed[rows]
+        share = self.cfg.fall_starts
+        if share <= 0 or not len(self.falls):
+            return self._uniform.take(count, self._draw_uniform)
+        before = int((torch.rand(count, generator=self.gen) < share).sum())
+        parts = [self._uniform.take(count - before, self._draw_uniform),
+                 self._before_falls.take(before, self._draw_before_falls)]
+        return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
+                Placement.cat([p[2] for p in parts]))
+
+    def _draw_uniform(self, m: int) -> tuple[Tensor, Tensor, Placement]:
+        ref = self.ref
+        clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
+        last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
+        frame = (torch.rand(m, generator=self.gen) * last).long()
+        return clip, frame, self.maths.place(clip, frame)
+
+    def _draw_before_falls(self, m: int) -> tuple[Tensor, Tensor, Placement]:
+        ref = self.ref
+        clip, fell_at = self.falls.draw(m, self.gen)
+        window = int(round(self.cfg.fall_starts_s * ref.fps))
+        back = torch.randint(window + 1, (m,), generator=self.gen)
+        frame = frames_before(clip, fell_at, back, ref.clip_len, ref.cyclic)
+        return clip, frame, self.maths.place(clip, frame)
 
     def reset(self, idx: Tensor) -> None:
         """Put characters ``idx`` at random reference starts, lifted clear of the floor."""
@@ -435,6 +509,9 @@ class GymShard:
         episodes = [Episode(s.rows[i, : k + 1].clone(), s.layout, c, f)
                     for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(),
                                           strict=True)]
+        if self.cfg.fall_starts > 0:
+            down = idx[fell[idx]]
+            self.falls.add(self.clip[down], self.t[down])
         self.reset(idx)
         return episodes
 

@@ -63,6 +63,10 @@ class GymConfig:
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
     compile: bool = False  # torch.compile the step's maths (StepMaths: faster steps, ~1 min to start)
     seed: int = 0
+    # Starts biased towards recent falls: this share of the restarts begins within fall_starts_s seconds
+    # before one of the shard's last falls (0: every start uniform over the clips, the paper's).
+    fall_starts: float = 0.0
+    fall_starts_s: float = 1.0
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
     boxes: BoxConfig = field(default_factory=BoxConfig)  # boxes thrown at each character (none by default; §5.1.7)
 
@@ -76,10 +80,20 @@ def with_world(cfg: GymConfig, terrain: dict | None = None, boxes: dict | None =
     return out
 
 
+def for_watching(cfg: GymConfig) -> GymConfig:
+    """The gym settings of a shard that is evaluated or watched rather than trained in: episodes
+    uncapped, the maths eager, every start uniform (no starts before falls)."""
+    return dataclasses.replace(cfg, max_frames=0, compile=False, fall_starts=0.0)
+
+
 def check_gym(cfg: GymConfig) -> None:
     """Refuse gym settings with no meaning, naming the setting."""
     if cfg.targets not in TARGETS:
         raise SupertrackError(f"gym.targets={cfg.targets!r}: one of {list(TARGETS)}")
+    if not 0.0 <= cfg.fall_starts <= 1.0:
+        raise SupertrackError(f"gym.fall_starts={cfg.fall_starts!r}: a share of the starts, from 0 to 1")
+    if cfg.fall_starts_s < 0.0:
+        raise SupertrackError(f"gym.fall_starts_s={cfg.fall_starts_s!r}: seconds before a fall, 0 or more")
     try:
         cfg.terrain.validate()
         cfg.boxes.validate()
@@ -116,6 +130,16 @@ def has_failed(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, c
     ``kin_next [N, B]``), drifted (rough ground) or diverged. ``-> [N]``."""
     return (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg)
             | has_drifted(sim, kin_next, length, cfg) | has_diverged(sim.pos))
+
+
+def frames_before(clip: Tensor, frame: Tensor, back: Tensor, clip_len: Tensor, cyclic: Tensor) -> Tensor:
+    """Start frames ``back`` frames before ``(clip, frame)`` (``[N]`` each), inside the range that a
+    start may take: a cyclic clip's frames wrap (``[0, len)``), a clip that plays once stops at its
+    first frame and ends a frame short of its last (``[0, len - 1)``), as uniform starts do."""
+    length = clip_len[clip]
+    f = frame - back
+    last = (length - 1).clamp(min=1)
+    return torch.where(cyclic[clip], f.remainder(length), torch.minimum(f.clamp(min=0), last - 1))
 
 
 @dataclass

@@ -13,7 +13,7 @@ simulation gets, frame after frame, and starts again from the simulated state ev
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -22,7 +22,7 @@ import torch
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
-from supertrack.sim.step import has_failed
+from supertrack.sim.step import for_watching, has_failed
 from supertrack.state import BodyState
 
 
@@ -40,8 +40,8 @@ class GeomShape:
 
 
 def single_shard(run: Run, seed: int = 0) -> GymShard:
-    """One character in the run's gym, for watching it: episodes uncapped, the maths eager."""
-    return GymShard(run.character, run.reference, replace(run.config.gym, max_frames=0, compile=False), 1, seed=seed)
+    """One character in the run's gym, for watching it (:func:`~supertrack.sim.step.for_watching`)."""
+    return GymShard(run.character, run.reference, for_watching(run.config.gym), 1, seed=seed)
 
 
 def character_shapes(mjcf: str) -> list[GeomShape]:

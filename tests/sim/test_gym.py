@@ -458,3 +458,80 @@ def test_starts_are_drawn_by_the_clips_weights(character: Character):
     sd = (10 / 11 * 1 / 11 / START_POOL) ** 0.5
     assert abs(share - 10 / 11) < 4 * sd
     assert 0 <= int(frame.min()) and int(frame.max()) < 60 and frame.double().std() > 10
+
+
+def test_frames_before_a_fall_worked_by_hand():
+    """A start `back` frames before a fall: a cyclic clip (60 frames) wraps, past its end too; a clip that plays
+    once (61 frames, starts in [0, 60)) stops at its first frame and a frame short of its last."""
+    from supertrack.sim.step import frames_before
+
+    clip_len, cyclic = torch.tensor([60, 61]), torch.tensor([True, False])
+    clip = torch.tensor([0, 0, 0, 1, 1, 1])
+    frame = torch.tensor([40, 10, 125, 40, 10, 60])
+    back = torch.tensor([30, 30, 5, 30, 30, 0])
+    assert frames_before(clip, frame, back, clip_len, cyclic).tolist() == [10, 40, 0, 10, 0, 59]
+
+
+def test_recent_falls_forget_the_oldest_first():
+    from supertrack.sim.shard import RecentFalls
+
+    falls = RecentFalls(size=4)
+    assert len(falls) == 0
+    falls.add(torch.tensor([0, 1, 2]), torch.tensor([10, 11, 12]))
+    falls.add(torch.tensor([3, 4]), torch.tensor([13, 14]))  # the first one is forgotten
+    assert len(falls) == 4
+    assert sorted(zip(falls.clip.tolist(), falls.frame.tolist(), strict=True)) == [(1, 11), (2, 12), (3, 13), (4, 14)]
+    clip, frame = falls.draw(200, torch.Generator().manual_seed(0))
+    assert set(clip.tolist()) == {1, 2, 3, 4} and torch.equal(frame, clip + 10)
+
+
+def test_starts_before_falls_take_their_share_and_are_placed_where_they_say(character: Character,
+                                                                            cyclic_ref: Reference):
+    """gym.fall_starts=0.5, fall_starts_s=0.05 (3 frames) with one fall remembered at frame 30: about half the
+    starts (and the uniform ones that land there by chance, 4 frames in 61) are in frames 27-30; each start's
+    placement is the reference pose of its own (clip, frame)."""
+    gym = make_gym(character, cyclic_ref, fall_starts=0.5, fall_starts_s=0.05)
+    try:
+        shard = gym.shards[0]
+        shard.falls.add(torch.tensor([0]), torch.tensor([30]))
+        clip, frame, placed = shard._take_starts(1000)
+        again = shard.maths.place(clip, frame)
+    finally:
+        gym.close()
+    near = ((frame >= 27) & (frame <= 30)).double().mean().item()
+    expected = 0.5 + 0.5 * 4 / 61
+    assert abs(near - expected) < 4 * (expected * (1 - expected) / 1000) ** 0.5
+    assert int(frame.max()) > 40  # the other half uniform
+    assert torch.equal(placed.qpos, again.qpos) and torch.equal(placed.kin.pos, again.kin.pos)
+
+
+def test_a_gym_with_fall_starts_restarts_its_fallen_characters_just_before_their_falls(character: Character,
+                                                                                       cyclic_ref: Reference):
+    """Every character starts at frame 0 and falls at frame 5 (a fall rule every state breaks, from frame 5);
+    with fall_starts=1 and 3 frames back every restart is in frames 2-5. Without it (the default) the gym
+    remembers no falls and its restarts are uniform over the clip."""
+    def restarts(**cfg) -> tuple[torch.Tensor, int]:
+        gym = make_gym(character, cyclic_ref, min_frames=5, fall_height=-1.0, **cfg)
+        try:
+            place_all(gym, 0)
+            ends = run(gym, 5)
+            assert [k for k, _ in ends] == [5] and all(ep.fell for ep in ends[0][1])  # all fell, at step 5
+            return torch.cat([s.t for s in gym.shards]), sum(len(s.falls) for s in gym.shards)
+        finally:
+            gym.close()
+
+    t, remembered = restarts(fall_starts=1.0, fall_starts_s=0.05)
+    assert remembered == N and 2 <= int(t.min()) and int(t.max()) <= 5
+    t, remembered = restarts()
+    assert remembered == 0 and int(t.max()) > 5
+
+
+def test_watching_and_evaluating_start_uniformly():
+    """Evaluation and the viewer take the run's gym with episodes uncapped, the maths eager and no starts
+    before falls; the rest as the run had it. A share of starts outside 0-1 is refused."""
+    from supertrack.sim.step import check_gym, for_watching
+
+    cfg = for_watching(GymConfig(characters=64, fall_starts=0.5, max_frames=512, compile=True, fall_height=0.3))
+    assert (cfg.fall_starts, cfg.max_frames, cfg.compile, cfg.characters, cfg.fall_height) == (0.0, 0, False, 64, 0.3)
+    with pytest.raises(SupertrackError, match=r"gym.fall_starts=1.5: a share of the starts, from 0 to 1"):
+        check_gym(GymConfig(fall_starts=1.5))
