@@ -473,6 +473,7 @@ def test_frames_before_a_fall_worked_by_hand():
 
 
 def test_recent_falls_forget_the_oldest_first():
+    """A memory of 4 falls given 5 holds the last 4, and draws only those, each with its own frame."""
     from supertrack.sim.shard import RecentFalls
 
     falls = RecentFalls(size=4)
