@@ -39,6 +39,7 @@ from supertrack.sim.step import (
     StepMaths,
     Targets,
     frames_before,
+    start_end,
     zero_policy,
 )
 from supertrack.sim.terrain import with_terrain
@@ -272,8 +273,7 @@ class GymShard:
     def _draw_uniform(self, m: int) -> tuple[Tensor, Tensor, Placement]:
         ref = self.ref
         clip = torch.multinomial(ref.weights, m, replacement=True, generator=self.gen)
-        last = torch.where(ref.cyclic[clip], ref.clip_len[clip], (ref.clip_len[clip] - 1).clamp(min=1))
-        frame = (torch.rand(m, generator=self.gen) * last).long()
+        frame = (torch.rand(m, generator=self.gen) * start_end(ref.clip_len[clip], ref.cyclic[clip])).long()
         return clip, frame, self.maths.place(clip, frame)
 
     def _draw_before_falls(self, m: int) -> tuple[Tensor, Tensor, Placement]:

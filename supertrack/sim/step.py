@@ -132,14 +132,18 @@ def has_failed(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, c
             | has_drifted(sim, kin_next, length, cfg) | has_diverged(sim.pos))
 
 
+def start_end(clip_len: Tensor, cyclic: Tensor) -> Tensor:
+    """The end (exclusive) of the frames a start may take in each clip: a cyclic clip's whole length,
+    a clip that plays once a frame short of its last (``[N]`` each)."""
+    return torch.where(cyclic, clip_len, (clip_len - 1).clamp(min=1))
+
+
 def frames_before(clip: Tensor, frame: Tensor, back: Tensor, clip_len: Tensor, cyclic: Tensor) -> Tensor:
     """Start frames ``back`` frames before ``(clip, frame)`` (``[N]`` each), inside the range that a
-    start may take: a cyclic clip's frames wrap (``[0, len)``), a clip that plays once stops at its
-    first frame and ends a frame short of its last (``[0, len - 1)``), as uniform starts do."""
-    length = clip_len[clip]
-    f = frame - back
-    last = (length - 1).clamp(min=1)
-    return torch.where(cyclic[clip], f.remainder(length), torch.minimum(f.clamp(min=0), last - 1))
+    start may take (:func:`start_end`): a cyclic clip's frames wrap, a clip that plays once stops at
+    its first frame and ends a frame short of its last, as uniform starts do."""
+    end, f = start_end(clip_len[clip], cyclic[clip]), frame - back
+    return torch.where(cyclic[clip], f.remainder(end), torch.minimum(f.clamp(min=0), end - 1))
 
 
 @dataclass
