@@ -150,7 +150,9 @@ def preset(name: str) -> TrainConfig:
         # learns through it, and its evaluation leaves plain PD's level only once the world model's
         # error has fallen: ~850 iterations at 1e-3, ~350 at 3e-3, on walk); a buffer that turns over every
         # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
-        # iterations of data). README: "Presets" has the figures.
+        # iterations of data); a policy batch of 64 windows, not 128: ~1.2-1.3x the iterations in the
+        # same minutes, and they learn as much each (walk, 3 seeds against 3, interleaved).
+        # README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
             gym=GymConfig(characters=64, threads=1, compile=False),
@@ -158,7 +160,7 @@ def preset(name: str) -> TrainConfig:
             learner_threads=2,
             world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=3e-3, optimizer="muon",
                                          beta2=0.95),
-            policy=PolicyConfig(NetConfig(3, 256), batch=128, window=32, lr=3e-4, optimizer="muon", beta2=0.95),
+            policy=PolicyConfig(NetConfig(3, 256), batch=64, window=32, lr=3e-4, optimizer="muon", beta2=0.95),
             buffer_frames=30_000,
         )
     if name == "paper":

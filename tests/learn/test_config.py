@@ -25,6 +25,7 @@ def test_presets_carry_their_names_and_sizes():
     assert cpu.gym.threads == 1 and cpu.gym_inline  # the 2-core layout the cpu preset was measured with
     assert cpu.world_model.window == 8 and cpu.policy.window == 32
     assert (cpu.world_model.lr, cpu.policy.lr) == (3e-3, 3e-4)  # README "Presets": 3x the paper's each
+    assert (cpu.world_model.batch, cpu.policy.batch) == (256, 64)  # README "Presets": small batches, more iterations
 
 
 def test_unknown_preset_is_a_value_error():
