@@ -341,8 +341,8 @@ def cmd_render(args: argparse.Namespace) -> None:
         if not args.out.lower().endswith(".png"):
             raise SupertrackError("--at picks a strip's moments: give a .png --out")
     if args.control:
-        if args.clip or at:
-            raise SupertrackError("--control renders the steered controller: no --clip or --at")
+        if args.clip or at or args.ghost:
+            raise SupertrackError("--control renders the steered controller: no --clip, --at or --ghost")
         from supertrack.control.matcher import RandomPlayer
         from supertrack.viz.video import render_steered
 
@@ -356,8 +356,19 @@ def cmd_render(args: argparse.Namespace) -> None:
         return
     run = open_run(args.run, world=_world_changes(args))
     print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
-    path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True), at=at)
+    path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True), at=at,
+                           ghost=args.ghost)
     print(f"wrote {path}")
+
+
+def _add_ghost_arg(p: argparse.ArgumentParser) -> None:
+    from supertrack.viz.ghost import GHOST_PLACES
+
+    p.add_argument("--ghost", choices=GHOST_PLACES, default=None,
+                   help="where the mocap ghost is drawn: on the character (moved on the ground onto the simulated "
+                        "root and heading: the pose the policy tracks) or in the world, where the mocap is (on flat "
+                        "ground the character drifts away from it); default: on the character on flat ground, in "
+                        "the world on rough ground")
 
 
 def cmd_view(args: argparse.Namespace) -> None:
@@ -368,8 +379,9 @@ def cmd_view(args: argparse.Namespace) -> None:
     from supertrack.viz.view import Viewer
 
     _setup_threads(1)
-    if args.control and (args.data or args.clip):
-        raise SupertrackError("--control steers a motion-matching controller on its database: no --data or --clip")
+    if args.control and (args.data or args.clip or args.ghost):
+        raise SupertrackError("--control steers a motion-matching controller on its database: no --data, --clip or "
+                              "--ghost")
     run = open_run(args.run, args.control or args.data, getattr(args, "checkpoint", None), world=_world_changes(args))
     if run.data_note:
         print(f"note: {run.data_note}", flush=True)
@@ -385,7 +397,7 @@ def cmd_view(args: argparse.Namespace) -> None:
         print(f"view: steering a motion-matching controller on {args.control} ({len(matcher.db.features):,} "
               "matchable frames): keys W A S D on the page (shift runs, X stops), or its buttons", flush=True)
     else:
-        live = LiveCharacter(run, args.clip)
+        live = LiveCharacter(run, args.clip, ghost=args.ghost)
     viewer = Viewer(live, host=args.host, port=args.port)
     print(f"view: {args.run} ({run.algorithm}, iteration {run.iteration}) on {len(live.clips)} clip(s), live at "
           f"http://localhost:{viewer.port} (from another machine: ssh -L {viewer.port}:localhost:{viewer.port} "
@@ -509,7 +521,8 @@ demo done in {(time.time() - t0) / 60:.1f} minutes. Outputs in {out}/:
   checkpoint.pt   the networks; continue with: supertrack train --out {out} --resume --minutes 30
   survival.png    S(t): the fraction of characters still up after t seconds (trained policy)
   training.png    normalised episode length and every loss term against time and iterations
-  tracking.mp4    the simulated character (solid) following the mocap (blue ghost)
+  tracking.mp4    the simulated character (solid) following the mocap (the blue ghost, drawn on the
+                  character: `supertrack render --ghost world` draws it where the mocap is)
 What the figures mean: normalised episode length is how much of a 512-frame (8.5 s) episode the
 character lasts before its head is 25 cm off the mocap's; survival S(t) is the fraction of
 characters still up after t seconds; position error is the mean distance between simulated and
@@ -999,6 +1012,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
     rd.add_argument("--at", default=None, metavar="T1,T2,...",
                     help="with a .png --out: the strip's moments in seconds (default four, evenly to --seconds)")
+    _add_ghost_arg(rd)
     rd.add_argument("--control", default=None, metavar="SPEC",
                     help="render the character tracking a motion-matching controller on this locomotion database, "
                          "steered by the scripted player of `control record` (the ghost: the controller's pose)")
@@ -1018,6 +1032,7 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--port", type=int, default=8080, help="port of the page (default 8080)")
     vw.add_argument("--host", default="0.0.0.0", help="address to serve on (default 0.0.0.0: every interface)")
     vw.add_argument("--seconds", type=float, default=None, help="stop after this long (default: at Ctrl-C)")
+    _add_ghost_arg(vw)
     vw.add_argument("--control", default=None, metavar="SPEC",
                     help="steer a motion-matching controller on this locomotion database (a data spec of BVH takes on "
                          "the run's skeleton) from the page; the character tracks its output live")

@@ -24,6 +24,7 @@ from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
 from supertrack.sim.step import for_watching, has_failed
 from supertrack.state import BodyState
+from supertrack.viz.ghost import check_place, default_place, placed
 
 
 @dataclass(frozen=True)
@@ -62,8 +63,10 @@ def character_shapes(mjcf: str) -> list[GeomShape]:
 class LiveCharacter:
     """See the module docstring. ``step()`` advances one control step (1/60 s of simulated time)."""
 
-    def __init__(self, run: Run, clip: str | None = None, seed: int = 0):
+    def __init__(self, run: Run, clip: str | None = None, seed: int = 0, ghost: str | None = None):
         self.run = run
+        # where ghost() draws the reference: on the character or in the world (supertrack.viz.ghost)
+        self.ghost_place = check_place(ghost or default_place(run.config.gym.terrain.kind))
         self.fps = float(run.reference.fps)
         self.shard = single_shard(run, seed)
         self.clip = 0
@@ -158,6 +161,6 @@ class LiveCharacter:
         return s.pos[0].double().numpy(), s.rot[0].double().numpy()
 
     def ghost(self) -> tuple[np.ndarray, np.ndarray]:
-        """The reference's bodies at the character's frame, as :meth:`bodies`."""
-        k = self.shard.kinematic(0).kin
-        return k.pos[0].double().numpy(), k.rot[0].double().numpy()
+        """The reference's bodies at the character's frame, as :meth:`bodies`, at :attr:`ghost_place`."""
+        k = placed(self.shard.kinematic(0).kin[0], self.shard.sim[0], self.ghost_place)
+        return k.pos.double().numpy(), k.rot.double().numpy()

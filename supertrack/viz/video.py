@@ -12,6 +12,7 @@ import torch
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
+from supertrack.viz.ghost import check_place, default_place, placed
 from supertrack.viz.live import single_shard
 from supertrack.viz.render import GHOST_RGBA, PREDICTION_RGBA, Scene, write_video
 
@@ -79,13 +80,17 @@ def strip_steps(at: list[float] | None, seconds: float, fps: float) -> list[int]
 
 
 def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str | None = None,
-                    width: int = 640, height: int = 480, progress=None, at: list[float] | None = None) -> Path:
+                    width: int = 640, height: int = 480, progress=None, at: list[float] | None = None,
+                    ghost: str | None = None) -> Path:
     """The simulated character following ``clip`` (default: the first) with the reference as a
-    translucent ghost. A non-cyclic clip that ends restarts from its first frame. ``.png`` gives a
-    strip of the moments ``at`` (seconds; default four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
+    translucent ghost, drawn at ``ghost`` (``character`` or ``world``, :mod:`supertrack.viz.ghost`;
+    default: on the character on flat ground, in the world on rough ground). A non-cyclic clip that
+    ends restarts from its first frame. ``.png`` gives a strip of the moments ``at`` (seconds; default
+    four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
+    gym = run.config.gym
+    ghost = check_place(ghost or default_place(gym.terrain.kind))
     shard, c = _shard(run, clip)
     name = run.reference.names[c]
-    gym = run.config.gym
     fps = run.reference.fps
     strip = Path(out).suffix.lower() == ".png"
     if strip:
@@ -97,21 +102,22 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     frames = []
     with _rendering(scene, frames, progress):
-        _track(run, shard, scene, c, name, steps, want, frames, progress)
+        _track(run, shard, scene, c, name, steps, want, frames, progress, ghost)
     if strip:
         return write_strip(frames, out)
     return write_video(frames, out, fps / every)
 
 
 def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: int, want: set[int],
-           frames: list, progress) -> None:
-    """``steps`` control steps of the policy, a frame drawn after each step in ``want``."""
+           frames: list, progress, ghost: str) -> None:
+    """``steps`` control steps of the policy, a frame drawn after each step in ``want``, the ghost at ``ghost``."""
     fps = run.reference.fps
+    where = "on the character" if ghost == "character" else "in the world"
     for i in range(steps):
         _act(run, shard)
         if i in want:
-            scene.set_puppet(0, shard.kinematic(0).kin[0])
-            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap)",
+            scene.set_puppet(0, placed(shard.kinematic(0).kin[0], shard.sim[0], ghost))
+            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap, {where})",
                                       t=(i + 1) / fps))
         ref = run.reference
         if not bool(ref.cyclic[c]) and int(shard.t[0]) >= int(ref.clip_len[c]) - 1:

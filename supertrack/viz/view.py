@@ -147,6 +147,11 @@ class Viewer:
         speed = gui.add_slider("speed", min=0.05, max=1.0, step=0.05, initial_value=self.speed)
         follow = gui.add_checkbox("follow camera", initial_value=True)
         ghost = gui.add_checkbox("show the mocap ghost", initial_value=True)
+        on_character = gui.add_checkbox("the ghost on the character", initial_value=live.ghost_place == "character",
+                                        visible=not hasattr(live, "steer"),
+                                        hint="moved on the ground onto the simulated root, turned to its heading: "
+                                             "the pose the policy tracks; off, the ghost is where the mocap is (on "
+                                             "flat ground the character drifts away from it)")
         predict = gui.add_checkbox(f"world model, {PREDICTION_FRAMES} frames open loop (orange)", initial_value=False,
                                    visible=live.can_predict,
                                    hint="the world model steps beside the simulation with the same PD targets, "
@@ -183,6 +188,11 @@ class Viewer:
         def _(_event) -> None:
             for f in self.frames["ghost"]:
                 f.visible = ghost.value
+
+        @on_character.on_update
+        def _(_event) -> None:
+            with self._lock:
+                live.ghost_place = "character" if on_character.value else "world"
 
         @predict.on_update
         def _(_event) -> None:

@@ -138,6 +138,11 @@ def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path
     assert img.shape == (120, 320, 3)
     left, right = img[:, :160].astype(int), img[:, 160:].astype(int)
     assert np.abs(left - right).mean() > 0.5, "the two moments look the same"
+    world = imageio.imread(render_tracking(untrained_run, tmp_path / "world.png", at=[0.05, 0.3], width=160,
+                                           height=120, ghost="world"))
+    assert world.shape == img.shape
+    with pytest.raises(SupertrackError, match="ghost place 'beside'"):
+        render_tracking(untrained_run, tmp_path / "bad.png", ghost="beside")
 
 
 def test_a_video_of_the_steered_character(untrained_run, tmp_path):

@@ -1,0 +1,67 @@
+"""Where the reference (the ghost) is drawn beside the simulated character.
+
+On flat ground the policy tracks the pose in the character's own frame (the paper's local losses):
+nothing pulls the character back onto the mocap's path, so over seconds it drifts and turns away from
+it (the demo's walk, a policy that never falls: 2.6 m apart after 4 s, walking back the way it came
+after 7). A ghost drawn where the mocap is walks out of the picture, or into the camera. Drawn "on
+the character", it is moved on the ground onto the simulated root: turned about the vertical by the
+heading between the two roots and shifted so that its root is above the simulated one, its heights
+kept. That shows what the policy tracks. On rough ground the mocap's place is what the policy tracks
+(it is told the world difference, and episodes end beyond 1 m or 90 degrees, paper §4.2), and the
+ghost is drawn where the mocap is.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from supertrack.errors import SupertrackError
+from supertrack.math.quat import quat_conj, quat_identity, quat_mul, quat_rotate
+from supertrack.state import BodyState
+
+GHOST_PLACES = ("character", "world")
+
+
+def default_place(terrain_kind: str) -> str:
+    """``character`` on flat ground, ``world`` on rough ground (see the module docstring)."""
+    return "character" if terrain_kind == "flat" else "world"
+
+
+def check_place(place: str) -> str:
+    if place not in GHOST_PLACES:
+        raise SupertrackError(f"ghost place {place!r}: one of {', '.join(GHOST_PLACES)}")
+    return place
+
+
+def heading_between(rot_from: Tensor, rot_to: Tensor) -> Tensor:
+    """The rotation about the vertical (+z) nearest to taking ``rot_from`` to ``rot_to``: the twist
+    about z of ``rot_to (x) conj(rot_from)``; identity where that rotation has no twist to speak of (a
+    half turn about a horizontal axis). ``[..., 4], [..., 4] -> [..., 4]``."""
+    rel = quat_mul(rot_to, quat_conj(rot_from))
+    twist = torch.zeros_like(rel)
+    twist[..., 0], twist[..., 3] = rel[..., 0], rel[..., 3]
+    norm = twist.norm(dim=-1, keepdim=True)
+    identity = quat_identity(rel.shape[:-1], dtype=rel.dtype, device=rel.device)
+    return torch.where(norm > 1e-6, twist / norm.clamp_min(1e-12), identity)
+
+
+def on_character(ref: BodyState, sim_root_pos_w: Tensor, sim_root_rot_w: Tensor) -> BodyState:
+    """The reference's bodies ``ref`` (``[..., B]``, world) moved on the ground onto the simulated root
+    (``pos [..., 3]``, ``rot [..., 4]``, world): turned about the vertical through the reference's root
+    by the heading between the roots (:func:`heading_between`), then shifted horizontally so that its
+    root is above the simulated root. Heights stay the reference's; a rigid motion, so the pose and
+    every distance between bodies are the reference's. ``-> [..., B]``."""
+    yaw = heading_between(ref.rot[..., 0, :], sim_root_rot_w)[..., None, :].expand_as(ref.rot)  # [..., B, 4]
+    flat = torch.tensor([1.0, 1.0, 0.0], dtype=ref.pos.dtype, device=ref.pos.device)
+    from_root = ref.pos - ref.pos[..., :1, :] * flat  # [..., B, 3] about the root's spot on the ground
+    pos = quat_rotate(yaw, from_root) + (sim_root_pos_w * flat)[..., None, :]
+    return BodyState(pos, quat_rotate(yaw, ref.vel), quat_mul(yaw, ref.rot), quat_rotate(yaw, ref.ang))
+
+
+def placed(ref: BodyState, sim: BodyState, place: str) -> BodyState:
+    """The ghost of reference bodies ``ref`` beside simulated bodies ``sim`` (both ``[..., B]``, world),
+    drawn at ``place``: ``world`` (the mocap's place) or ``character`` (:func:`on_character`)."""
+    if check_place(place) == "world":
+        return ref
+    return on_character(ref, sim.pos[..., 0, :], sim.rot[..., 0, :])
