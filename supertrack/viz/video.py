@@ -85,8 +85,8 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     """The simulated character following ``clip`` (default: the first) with the reference as a
     translucent ghost, drawn at ``ghost`` (``character`` or ``world``, :mod:`supertrack.viz.ghost`;
     default: on the character on flat ground, in the world on rough ground). A non-cyclic clip that
-    ends restarts from its first frame. ``.png`` gives a strip of the moments ``at`` (seconds; default
-    four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
+    ends restarts from its first frame. ``.png`` gives a strip of the moments ``at`` (seconds, left to
+    right in the order given; default four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
     gym = run.config.gym
     ghost = check_place(ghost or default_place(gym.terrain.kind))
     shard, c = _shard(run, clip)
@@ -103,8 +103,9 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     frames = []
     with _rendering(scene, frames, progress):
         _track(run, shard, scene, c, name, steps, want, frames, progress, ghost)
-    if strip:
-        return write_strip(frames, out)
+    if strip:  # the frames come in time order; the strip's in the order the moments were asked
+        by_step = dict(zip(sorted(want), frames, strict=False))
+        return write_strip([by_step[p] for p in picks if p in by_step], out)
     return write_video(frames, out, fps / every)
 
 

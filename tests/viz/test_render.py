@@ -125,8 +125,9 @@ def test_the_world_model_view_rolls_out_64_frames_and_more(scene_parts, tmp_path
 
 
 def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path):
-    """render --out X.png: one frame a moment, side by side, each after the control step that ends nearest it (1.02 s
-    at 60 Hz: the 61st); four moments evenly to --seconds by default; a moment at 0 s or before is a clear error."""
+    """render --out X.png: one frame a moment, side by side in the order asked, each after the control step that ends
+    nearest it (1.02 s at 60 Hz: the 61st); four moments evenly to --seconds by default; a moment at 0 s or before is a
+    clear error; the ghost on the character or in the world, and no other place."""
     from supertrack.viz.video import render_tracking, strip_steps
 
     assert strip_steps([1.02, 0.5], 10.0, 60.0) == [60, 29]
@@ -141,6 +142,9 @@ def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path
     world = imageio.imread(render_tracking(untrained_run, tmp_path / "world.png", at=[0.05, 0.3], width=160,
                                            height=120, ghost="world"))
     assert world.shape == img.shape
+    backwards = imageio.imread(render_tracking(untrained_run, tmp_path / "back.png", at=[0.3, 0.05], width=160,
+                                               height=120)).astype(int)
+    assert np.array_equal(backwards[:, :160], right) and np.array_equal(backwards[:, 160:], left)
     with pytest.raises(SupertrackError, match="ghost place 'beside'"):
         render_tracking(untrained_run, tmp_path / "bad.png", ghost="beside")
 
