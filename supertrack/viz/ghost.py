@@ -6,9 +6,10 @@ from it (the demo's walk, upright all the while: 2.6 m apart after 4 s, and from
 back the way it came). A ghost drawn where the mocap is walks out of the picture, or into the
 camera. Drawn "on the character", it is moved on the ground onto the simulated root: turned about
 the vertical by the heading between the two roots and shifted so that its root is above the
-simulated one, its heights kept. That shows what the policy tracks. On rough ground the mocap's
-place is what the policy tracks (it is told the world difference, and episodes end beyond 1 m or 90
-degrees, paper §4.2), and the ghost is drawn where the mocap is.
+simulated one, its heights kept. That shows what the policy tracks. On rough ground the reference
+stands on the ground under the mocap's root, and a policy trained there tracks the mocap's place (it
+is told the world difference, and episodes end beyond 1 m or 90 degrees, paper §4.2): there the
+ghost is drawn where the mocap is.
 """
 
 from __future__ import annotations

@@ -124,10 +124,11 @@ def test_the_world_model_view_rolls_out_64_frames_and_more(scene_parts, tmp_path
     assert strip.shape[:2] == (72, 4 * 96)
 
 
-def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path):
+def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path, monkeypatch):
     """render --out X.png: one frame a moment, side by side in the order asked, each after the control step that ends
     nearest it (1.02 s at 60 Hz: the 61st); four moments evenly to --seconds by default; a moment at 0 s or before is a
     clear error; the ghost on the character or in the world, and no other place."""
+    from supertrack.viz import video
     from supertrack.viz.video import render_tracking, strip_steps
 
     assert strip_steps([1.02, 0.5], 10.0, 60.0) == [60, 29]
@@ -139,9 +140,16 @@ def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path
     assert img.shape == (120, 320, 3)
     left, right = img[:, :160].astype(int), img[:, 160:].astype(int)
     assert np.abs(left - right).mean() > 0.5, "the two moments look the same"
+    places, video_placed = [], video.placed
+
+    def placed(ref, sim, place):  # the video's own, noting the place asked
+        places.append(place)
+        return video_placed(ref, sim, place)
+
+    monkeypatch.setattr(video, "placed", placed)
     world = imageio.imread(render_tracking(untrained_run, tmp_path / "world.png", at=[0.05, 0.3], width=160,
                                            height=120, ghost="world"))
-    assert world.shape == img.shape
+    assert world.shape == img.shape and places == ["world", "world"]
     backwards = imageio.imread(render_tracking(untrained_run, tmp_path / "back.png", at=[0.3, 0.05], width=160,
                                                height=120)).astype(int)
     assert np.array_equal(backwards[:, :160], right) and np.array_equal(backwards[:, 160:], left)
