@@ -151,7 +151,7 @@ def preset(name: str) -> TrainConfig:
         # error has fallen: ~850 iterations at 1e-3, ~350 at 3e-3, on walk); a buffer that turns over every
         # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
         # iterations of data); a policy batch of 64 windows, not 128: ~1.2-1.3x the iterations in the
-        # same minutes, and they learn as much each (walk, 3 seeds against 3, interleaved).
+        # same minutes, every walk bar met in each seed (walk, 3 seeds against 3, interleaved).
         # README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",

@@ -2,14 +2,13 @@
 
 On flat ground the policy tracks the pose in the character's own frame (the paper's local losses):
 nothing pulls the character back onto the mocap's path, so over seconds it drifts and turns away
-from it (the demo's walk, upright all the while: 2.6 m apart after 4 s, and from about 5.5 s walking
-back the way it came). A ghost drawn where the mocap is walks out of the picture, or into the
-camera. Drawn "on the character", it is moved on the ground onto the simulated root: turned about
-the vertical by the heading between the two roots and shifted so that its root is above the
-simulated one, its heights kept. That shows what the policy tracks. On rough ground the reference
-stands on the ground under the mocap's root, and a policy trained there tracks the mocap's place (it
-is told the world difference, and episodes end beyond 1 m or 90 degrees, paper §4.2): there the
-ghost is drawn where the mocap is.
+from it (the demo's walk, upright all the while, leaves the mocap's line within seconds). A ghost
+drawn where the mocap is walks out of the picture, or into the camera. Drawn "on the character", it
+is moved on the ground onto the simulated root: turned about the vertical by the heading between the
+two roots and shifted so that its root is above the simulated one, its heights kept. That shows what
+the policy tracks. On rough ground the reference stands on the ground under the mocap's root, and a
+policy trained there tracks the mocap's place (it is told the world difference, and episodes end
+beyond 1 m or 90 degrees, paper §4.2): there the ghost is drawn where the mocap is.
 """
 
 from __future__ import annotations
