@@ -105,6 +105,18 @@ def quat_from_axis_angle(axis: Tensor, angle: Tensor) -> Tensor:
     return torch.cat((torch.cos(half), torch.sin(half) * axis), dim=-1)
 
 
+def quat_twist(q: Tensor, axis: Tensor) -> Tensor:
+    """The twist of ``q`` about unit ``axis`` (swing-twist decomposition, ``q = swing (x) twist``): the
+    rotation about ``axis`` nearest to ``q``, ``normalize(w, (v . axis) axis)``. Where ``q`` has no twist
+    to speak of (a half turn about an axis perpendicular to ``axis``) it is the identity.
+    ``[..., 4], [..., 3] -> [..., 4]``."""
+    along = (q[..., 1:] * axis).sum(-1, keepdim=True)  # [..., 1]
+    twist = torch.cat((q[..., :1], along * axis.expand_as(q[..., 1:])), dim=-1)
+    norm = twist.norm(dim=-1, keepdim=True)
+    identity = quat_identity(twist.shape[:-1], dtype=q.dtype, device=q.device)
+    return torch.where(norm > 1e-6, twist / norm.clamp_min(1e-12), identity)
+
+
 def quat_diff_rotvec(a: Tensor, b: Tensor) -> Tensor:
     """Rotation vector of ``a (x) b^-1``: the world-frame rotation taking ``b`` to ``a``.
 

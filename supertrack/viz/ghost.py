@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from supertrack.errors import SupertrackError
-from supertrack.math.quat import quat_conj, quat_identity, quat_mul, quat_rotate
+from supertrack.math.quat import quat_conj, quat_mul, quat_rotate, quat_twist
 from supertrack.state import BodyState
 
 GHOST_PLACES = ("character", "world")
@@ -36,14 +36,10 @@ def check_place(place: str) -> str:
 
 def heading_between(rot_from: Tensor, rot_to: Tensor) -> Tensor:
     """The rotation about the vertical (+z) nearest to taking ``rot_from`` to ``rot_to``: the twist
-    about z of ``rot_to (x) conj(rot_from)``; identity where that rotation has no twist to speak of (a
-    half turn about a horizontal axis). ``[..., 4], [..., 4] -> [..., 4]``."""
-    rel = quat_mul(rot_to, quat_conj(rot_from))
-    twist = torch.zeros_like(rel)
-    twist[..., 0], twist[..., 3] = rel[..., 0], rel[..., 3]
-    norm = twist.norm(dim=-1, keepdim=True)
-    identity = quat_identity(rel.shape[:-1], dtype=rel.dtype, device=rel.device)
-    return torch.where(norm > 1e-6, twist / norm.clamp_min(1e-12), identity)
+    about z of ``rot_to (x) conj(rot_from)`` (:func:`quat_twist`; identity where that rotation has no
+    twist to speak of, a half turn about a horizontal axis). ``[..., 4], [..., 4] -> [..., 4]``."""
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=rot_to.dtype, device=rot_to.device)
+    return quat_twist(quat_mul(rot_to, quat_conj(rot_from)), up)
 
 
 def on_character(ref: BodyState, sim_root_pos_w: Tensor, sim_root_rot_w: Tensor) -> BodyState:

@@ -25,6 +25,7 @@ from supertrack.math.quat import (
     quat_slerp,
     quat_to_matrix,
     quat_to_rotvec,
+    quat_twist,
     quat_unroll,
     rotvec_to_quat,
     two_axis,
@@ -182,6 +183,35 @@ def test_axis_angle_and_diff_rotvec():
     b = random_quats(6)
     d = quat_diff_rotvec(quat_mul(QZ90, b), b)
     assert torch.allclose(d, torch.tensor([0.0, 0.0, math.pi / 2], dtype=D).expand(6, 3))
+
+
+def test_twist_by_hand():
+    """qz90 (x) qx90 is 120 degrees about (1, 1, 1), (1/2, 1/2, 1/2, 1/2): its twist about z is qz90. A rotation
+    about z is its own twist, one about x has none (identity, also for the half turn, whose twist is undefined),
+    and a per-row axis picks each row's own."""
+    q = quat_mul(QZ90, QX90)
+    assert torch.allclose(q, torch.full((4,), 0.5, dtype=D))
+    assert torch.allclose(quat_twist(q, EZ), QZ90)
+    about_z = quat_from_axis_angle(EZ, torch.tensor(0.7, dtype=D))
+    assert torch.allclose(quat_twist(about_z, EZ), about_z)
+    ident = quat_identity(dtype=D)
+    assert torch.allclose(quat_twist(QX90, EZ), ident)
+    assert torch.allclose(quat_twist(torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=D), EZ), ident)
+    rows = quat_twist(q.expand(3, 4), torch.stack((EX, EY, EZ)))
+    assert torch.allclose(rows, torch.stack((QX90, QY90, QZ90)))
+
+
+def test_twist_leaves_a_swing_perpendicular_to_the_axis():
+    """q = swing (x) twist, with the swing's axis perpendicular to the twist's: q (x) conj(twist) has no part
+    along the axis, and the twist is a unit rotation about it."""
+    q = random_quats(32, seed=3)
+    axis = quat_rotate(random_quats(1, seed=4), EZ[None])[0]
+    twist = quat_twist(q, axis)
+    swing = quat_mul(q, quat_conj(twist))
+    assert torch.allclose((swing[:, 1:] * axis).sum(-1), torch.zeros(32, dtype=D), atol=1e-12)
+    assert torch.allclose(twist.norm(dim=-1), torch.ones(32, dtype=D))
+    assert torch.allclose(torch.linalg.cross(twist[:, 1:], axis.expand(32, 3), dim=-1), torch.zeros(32, 3, dtype=D),
+                          atol=1e-12)
 
 
 def test_angle_between_rotations():
