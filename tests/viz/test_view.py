@@ -100,6 +100,26 @@ def test_the_page_draws_the_character_and_it_moves(run: Run):
     assert viewer.steps > 30
 
 
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install chromium)")
+def test_the_pages_checkbox_moves_the_ghost_between_character_and_world(run: Run):
+    """The panel's "the ghost on the character" checkbox, clicked in the page, sets where the live character draws
+    the ghost: on flat ground it starts on the character, one click puts it where the mocap is, another back."""
+    from supertrack.viz.view import Viewer
+
+    live = LiveCharacter(run)
+    assert live.ghost_place == "character"
+    viewer = Viewer(live, host="127.0.0.1", port=free_port())
+    with viewer_page(viewer) as page:
+        box = page.get_by_label("the ghost on the character")
+        box.wait_for(timeout=60_000)
+        for want in ("world", "character"):
+            box.click()
+            deadline = time.monotonic() + 20
+            while live.ghost_place != want and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert live.ghost_place == want
+
+
 def test_the_world_model_predicts_open_loop_beside_the_simulation(run: Run):
     """With predict = 4, the world model steps beside the simulation with its PD targets and starts again from the
     simulated state every 4 frames: one frame after a new window begins it is one world-model step from the state
