@@ -42,7 +42,12 @@ THRESHOLDS = (0.5, 0.95)
 HIGHER_IS_BETTER = ("normalized_episode_length", "survival_10s", "survival_60s")
 LOWER_IS_BETTER = ("pos_err_l_m", "rot_err_rad")
 METHODS = ("supertrack", "ppo")
-EVALS = {False: "evals", True: "evals_raw"}  # a run's evaluations: of what eval loads, of the trained weights
+EVALS_DIRS = ("evals", "evals_raw")  # a run's evaluations: of what eval loads, of the trained weights (--raw-policy)
+
+
+def evals_dir(raw_policy: bool) -> str:
+    """The folder of a run's evaluations: ``evals_raw`` of the trained weights, ``evals`` of what eval loads."""
+    return EVALS_DIRS[1] if raw_policy else EVALS_DIRS[0]
 
 
 def figures(ev: dict) -> dict:
@@ -114,7 +119,7 @@ def _points(run: Path) -> list[tuple[str, float]]:
 
 def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_seconds: float, progress,
               parallel: int = 2, raw_policy: bool = False) -> list[dict]:
-    evals = run / EVALS[raw_policy]
+    evals = run / evals_dir(raw_policy)
     evals.mkdir(exist_ok=True)
     results: dict[str, dict] = {}
     todo = []
@@ -182,7 +187,7 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
                 progress(f"[seed{seed}] {run} holds {done:.2f} of the {minutes:g} min: continuing it (--resume)")
                 _keep_as_snapshot(run, done)
                 for stale in ("checkpoint.json", "best.json"):  # the evaluations of networks about to change
-                    for evals in EVALS.values():
+                    for evals in EVALS_DIRS:
                         (run / evals / stale).unlink(missing_ok=True)
                 cmd = _cli(*trainer, "--out", str(run), "--resume", "--minutes", f"{minutes - done:.4f}", "--json")
             progress(f"[seed{seed}] {' '.join(cmd[2:])}")
