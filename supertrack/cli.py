@@ -628,6 +628,11 @@ def cmd_bench_compare(args: argparse.Namespace) -> None:
         _print_json(result)
 
 
+def _iteration_note(point: dict) -> str:
+    """`` (it. N)``: the training iteration of a learning curve's point, where it has one."""
+    return "" if point.get("iteration") is None else f" (it. {point['iteration']:,})"
+
+
 def cmd_bench_learning(args: argparse.Namespace) -> None:
     from supertrack.bench.learning import bench_learning
 
@@ -636,7 +641,8 @@ def cmd_bench_learning(args: argparse.Namespace) -> None:
                             args.episodes, args.max_seconds, args.first_seed, method=args.method,
                             raw_policy=args.raw_policy, progress=lambda m: print(m, flush=True))
     for name, s in result["per_seed"].items():
-        curve = ", ".join(f"{p['minutes']:.1f} min {p['normalized_episode_length']:.3f}" for p in s["curve"])
+        curve = ", ".join(f"{p['minutes']:.1f} min{_iteration_note(p)} {p['normalized_episode_length']:.3f}"
+                          for p in s["curve"])
         best = (f"; best.pt (training curve {s['best']['training_curve']:.3f} at {s['best']['minutes']:.1f} min) "
                 f"{s['best']['normalized_episode_length']:.3f}" if "best" in s else "")
         print(f"{name}: {curve}; first >= 0.5 at {s['minutes_to_0.5']} min, >= 0.95 at {s['minutes_to_0.95']} min"

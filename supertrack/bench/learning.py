@@ -105,25 +105,32 @@ def _keep_as_snapshot(run: Path, minutes: float) -> None:
     checkpoint.save_snapshot(run, checkpoint.networks(checkpoint.load(run / checkpoint.CHECKPOINT)), minutes)
 
 
-def _points(run: Path) -> list[tuple[str, float]]:
-    """``(checkpoint argument, minutes)`` of every snapshot and of the last checkpoint (a snapshot
-    taken in the run's last seconds is the last checkpoint, and is left out)."""
-    last = float(checkpoint.load(run / checkpoint.CHECKPOINT)["seconds"]) / 60
+def _points(run: Path) -> list[tuple[str, float, int | None]]:
+    """``(checkpoint argument, minutes, iteration)`` of every snapshot and of the last checkpoint (a
+    snapshot taken in the run's last seconds is the last checkpoint, and is left out)."""
+    last = checkpoint.load(run / checkpoint.CHECKPOINT)
+    last_minutes = float(last["seconds"]) / 60
     pts = []
     for snap in sorted((run / "snapshots").glob("*.pt")):
-        minutes = float(checkpoint.load(snap)["minutes"])
-        if last - minutes > 0.1:
-            pts.append((snap.name, minutes))
-    return [*pts, (str(run / checkpoint.CHECKPOINT), last)]
+        state = checkpoint.load(snap)
+        minutes = float(state["minutes"])
+        if last_minutes - minutes > 0.1:
+            pts.append((snap.name, minutes, _iteration(state)))
+    return [*pts, (str(run / checkpoint.CHECKPOINT), last_minutes, _iteration(last))]
 
 
-def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_seconds: float, progress,
+def _iteration(state: dict) -> int | None:
+    """The training iteration a checkpoint or snapshot was kept at (``None`` where it does not say)."""
+    return int(state["iteration"]) if "iteration" in state else None
+
+
+def _evaluate(run: Path, points: list[tuple[str, float, int | None]], episodes: int, max_seconds: float, progress,
               parallel: int = 2, raw_policy: bool = False) -> list[dict]:
     evals = run / evals_dir(raw_policy)
     evals.mkdir(exist_ok=True)
     results: dict[str, dict] = {}
     todo = []
-    for name, minutes in points:
+    for name, minutes, _ in points:
         cached = evals / f"{Path(name).stem}.json"
         if cached.exists():
             results[name] = json.loads(cached.read_text())
@@ -141,7 +148,7 @@ def _evaluate(run: Path, points: list[tuple[str, float]], episodes: int, max_sec
             res = _last_json(_stream(proc, f"[{run.name} eval]", lambda m: None), f"eval of {name}")
             cached.write_text(json.dumps(res))
             results[name] = res
-    return [{"minutes": round(minutes, 2), **figures(results[name])} for name, minutes in points]
+    return [{"minutes": round(minutes, 2), "iteration": it, **figures(results[name])} for name, minutes, it in points]
 
 
 def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets: list[str] | None = None,
@@ -197,8 +204,8 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
         best = run / checkpoint.BEST
         if best.exists():
             kept = checkpoint.load(best)
-            point = _evaluate(run, [(str(best), float(kept["minutes"]))], episodes, max_seconds, progress,
-                              raw_policy=raw_policy)[0]
+            point = _evaluate(run, [(str(best), float(kept["minutes"]), _iteration(kept))], episodes, max_seconds,
+                              progress, raw_policy=raw_policy)[0]
             bests[f"seed{seed}"] = {**point, "training_curve": round(float(kept["normalized_episode_length"]), 4)}
 
     per_seed = {}

@@ -18,8 +18,8 @@ from supertrack.learn import config
 
 
 class FakeProcess:
-    """``train`` (and ``baseline ppo``, alike) writes a checkpoint, snapshots at 1, 2, 3 minutes and a best.pt
-    of 1.5 minutes; ``eval`` prints
+    """``train`` (and ``baseline ppo``, alike) writes a checkpoint (iteration 42), snapshots at 1, 2, 3 minutes
+    (iterations 10, 20, 30) and a best.pt of 1.5 minutes (iteration 15); ``eval`` prints
     figures that grow with the snapshot's minutes, faster for higher seeds (seed s: episode length =
     minutes x (s + 1) / 4, capped at 1)."""
 
@@ -44,9 +44,9 @@ class FakeProcess:
                 config.save_yaml(config.apply_overrides(cfg, sets), out / "config.yaml")
             for m in (1.0, 2.0, 3.0):
                 if before < m < before + minutes:
-                    torch.save({"minutes": m + 0.01}, out / "snapshots" / f"{m:06.2f}min.pt")
+                    torch.save({"minutes": m + 0.01, "iteration": int(10 * m)}, out / "snapshots" / f"{m:06.2f}min.pt")
             torch.save({"seconds": 60.0 * (before + minutes) + 0.5, "iteration": 42}, out / "checkpoint.pt")
-            torch.save({"minutes": 1.5, "normalized_episode_length": 0.4}, out / "best.pt")
+            torch.save({"minutes": 1.5, "normalized_episode_length": 0.4, "iteration": 15}, out / "best.pt")
             self.stdout = iter(["training...\n", json.dumps({"iterations": 42}) + "\n"])
         elif args[0] == "bench":  # bench world-model RUN
             self.stdout = iter([json.dumps({"benchmark": "world_model", "pos_err_m_8": 0.01, "pos_err_m_32": 0.05,
@@ -90,9 +90,10 @@ def test_seeds_train_in_turn_and_every_snapshot_is_evaluated(calls: list[list[st
                for c in calls if c[3] == "eval")
     s0, s1 = result["per_seed"]["seed0"], result["per_seed"]["seed1"]
     assert [p["minutes"] for p in s0["curve"]] == [1.01, 2.01, 3.01, 4.01]
+    assert [p["iteration"] for p in s0["curve"]] == [10, 20, 30, 42]  # each snapshot's own, the last checkpoint's
     # seed0: 0.2525, 0.5025, 0.7525, 1.0 -> first >= 0.5 at 2.01, >= 0.95 at 4.01; seed1 twice as fast.
     assert s0["minutes_to_0.5"] == 2.01 and s0["minutes_to_0.95"] == 4.01
-    assert s0["best"] == {"minutes": 1.5, "normalized_episode_length": 0.375, "survival_10s": 0.375,
+    assert s0["best"] == {"minutes": 1.5, "iteration": 15, "normalized_episode_length": 0.375, "survival_10s": 0.375,
                           "survival_60s": None, "pos_err_l_m": pytest.approx(0.04), "rot_err_rad": 0.2,
                           "training_curve": 0.4}
     assert s1["minutes_to_0.5"] == 1.01 and s1["minutes_to_0.95"] == 2.01
@@ -263,6 +264,6 @@ def test_the_command_prints_each_seed_and_the_json(calls: list[list[str]], tmp_p
     assert main(["bench", "learning", "--minutes", "2", "--seeds", "2", "--snapshot-minutes", "1", "--max-seconds",
                  "30", "--out", str(tmp_path), "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
-    assert any(line.startswith("seed1: 1.0 min") for line in out)
+    assert any(line.startswith("seed1: 1.0 min (it. 10) 0.505, ") for line in out)
     assert any(line.startswith("final, median over 2 seeds") and "at 60 s n/a" in line for line in out)
     assert json.loads(out[-1])["benchmark"] == "learning"
