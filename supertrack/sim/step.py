@@ -64,7 +64,8 @@ class GymConfig:
     compile: bool = False  # torch.compile the step's maths (StepMaths: faster steps, ~1 min to start)
     seed: int = 0
     # Starts biased towards recent falls: this share of the restarts begins within fall_starts_s seconds
-    # before one of the shard's last falls (0: every start uniform over the clips, the paper's).
+    # before one of the shard's last falls (0: every start uniform over the clips, the paper's). 0.5 on
+    # backflip, 3 seeds against 3, interleaved: behind at 10 and 15 minutes (docs/results.md), so off.
     fall_starts: float = 0.0
     fall_starts_s: float = 1.0
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
