@@ -199,8 +199,8 @@ def bench_learning(data: str, minutes: float, seeds: int, out: str | Path, sets:
                 cmd = _cli(*trainer, "--out", str(run), "--resume", "--minutes", f"{minutes - done:.4f}", "--json")
             progress(f"[seed{seed}] {' '.join(cmd[2:])}")
             _stream(_start(cmd), f"[seed{seed}]", progress)
-        iterations[f"seed{seed}"] = int(checkpoint.load(run / checkpoint.CHECKPOINT)["iteration"])
         curves[f"seed{seed}"] = _evaluate(run, _points(run), episodes, max_seconds, progress, raw_policy=raw_policy)
+        iterations[f"seed{seed}"] = curves[f"seed{seed}"][-1]["iteration"]  # the last point is the last checkpoint
         best = run / checkpoint.BEST
         if best.exists():
             kept = checkpoint.load(best)
