@@ -297,13 +297,18 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
 
 def _eval_plots(result: dict, args: argparse.Namespace, name: str) -> None:
-    """The evaluation's plots in the run folder; on data the run was not trained on their names carry
-    that data's name, so the run's own plots are kept."""
+    """The evaluation's plots in the run folder; on data the run was not trained on, of another of its
+    checkpoints (``--checkpoint``) or of its trained weights (``--raw-policy``), their names say so, so the
+    plots of the run's own last checkpoint are kept."""
     from supertrack.eval.plots import plot_per_clip, plot_survival, plot_training
 
     folder = Path(args.run)
     other = result.get("data_note") is not None  # data the run was not trained on: plots of their own
     tag = ("" if name == "trained" else f"_{name}") + (f"_{_data_tag(args.data)}" if other else "")
+    if getattr(args, "checkpoint", None):
+        tag += "_" + re.sub(r"[^A-Za-z0-9_+.-]+", "_", Path(args.checkpoint).stem)
+    if getattr(args, "raw_policy", False):
+        tag += "_raw"
     if args.per_clip:
         result["per_clip_png"] = str(plot_per_clip(result, folder / f"per_clip{tag}.png",
                                                    f"{name} policy of {folder.name}, each clip alone"

@@ -34,3 +34,27 @@ def test_a_run_with_a_weight_average_is_evaluated_with_it_or_with_the_trained_we
                  "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert 0 < res["normalized_episode_length"] <= 1
+
+
+def test_the_plots_of_another_checkpoint_or_the_raw_weights_keep_the_runs_own(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """`eval --checkpoint FILE` and `eval --raw-policy` write plots named after what they evaluated
+    (survival_mine.png, survival_raw.png), so survival.png of the run's last checkpoint stays as it was."""
+    import shutil
+
+    take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(take), "--iterations", "2", "--out", str(run),
+                 *[a for s in TINY_TRAIN for a in ("--set", s)]]) == 0
+    shutil.copy(run / checkpoint.CHECKPOINT, tmp_path / "mine.pt")
+    evals = ["--episodes", "1", "--max-seconds", "0.5", "--json"]
+    pngs = []
+    for extra in ([], ["--checkpoint", str(tmp_path / "mine.pt")], ["--raw-policy"]):
+        capsys.readouterr()
+        assert main(["eval", str(run), *extra, *evals]) == 0
+        pngs.append(Path(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["survival_png"]))
+        if not extra:
+            first = (run / "survival.png").read_bytes()
+    assert [p.name for p in pngs] == ["survival.png", "survival_mine.png", "survival_raw.png"]
+    assert all(p.parent == run and p.stat().st_size > 0 for p in pngs)
+    assert (run / "survival.png").read_bytes() == first
