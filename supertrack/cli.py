@@ -749,18 +749,26 @@ def cmd_control_record(args: argparse.Namespace) -> None:
           f"{time.monotonic() - t0:.1f} s; train on it with: supertrack train --data {path}")
 
 
+def _experiment_line(e) -> str:
+    """One experiment for ``experiment --help``: its arms and its defaults, e.g. ``policy-lag (lag 1 / lag
+    15 / lag 100: 1 seed x 10 min on deepmimic:walk)``."""
+    arms = "SuperTrack against PPO" if e.kind == "compare" else " / ".join(v.label for v in e.variants)
+    base = f", after a {e.base_minutes:g}-min run on {e.base_data}" if e.base_data else ""
+    return f"{e.name} ({arms}: {e.seeds} seed{'s' if e.seeds > 1 else ''} x {e.minutes:g} min on {e.data}{base})"
+
+
 def _add_experiment_parser(sub) -> None:
     from supertrack.bench.experiment import EXPERIMENTS
 
-    listing = "; ".join(f"{e.name} ({len(e.variants)} variants)" for e in EXPERIMENTS.values())
+    listing = "; ".join(_experiment_line(e) for e in EXPERIMENTS.values())
     xp = sub.add_parser("experiment", help="one of the paper's experiments at this machine's scale",
-                        description=f"Experiments: {listing}. Each variant is trained and evaluated by bench "
-                                    "learning; NAME.json and NAME.png go into --out.")
+                        description=f"Experiments, with their defaults: {listing}. Each variant is trained and "
+                                    "evaluated by bench learning; NAME.json and NAME.png go into --out.")
     xp.add_argument("name", choices=list(EXPERIMENTS), help="the experiment")
     xp.add_argument("--minutes", type=float, default=None, help="training time of each variant and seed "
-                                                                "(default: the experiment's, 7.5 or 10)")
+                                                                "(default: the experiment's, listed above)")
     xp.add_argument("--seeds", type=int, default=None, help="seeds a variant (default: the experiment's, mostly 1)")
-    xp.add_argument("--data", default=None, help="data spec (default: the experiment's, deepmimic:walk)")
+    xp.add_argument("--data", default=None, help="data spec (default: the experiment's, mostly deepmimic:walk)")
     xp.add_argument("--episodes", type=int, default=32, help="evaluation episodes of each snapshot (default 32)")
     xp.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="a setting for every SuperTrack training of the experiment, before each variant's own (PPO "

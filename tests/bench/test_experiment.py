@@ -77,6 +77,18 @@ def test_an_unknown_experiment_lists_the_known(tmp_path: Path):
         xp.run_experiment("lag", tmp_path)
 
 
+def test_the_help_lists_each_experiments_arms_and_defaults():
+    """`experiment --help` names each experiment's arms, seeds, minutes and data (not a count of variants:
+    imbalance has none, it compares two methods)."""
+    from supertrack.cli import _experiment_line
+
+    assert _experiment_line(xp.EXPERIMENTS["policy-lag"]) == (
+        "policy-lag (lag 1 / lag 15 / lag 100: 1 seed x 10 min on deepmimic:walk)")
+    assert _experiment_line(xp.EXPERIMENTS["seeds"]).endswith(": 3 seeds x 7.5 min on deepmimic:walk)")
+    assert _experiment_line(xp.EXPERIMENTS["imbalance"]).startswith("imbalance (SuperTrack against PPO: 1 seed x 15")
+    assert _experiment_line(xp.EXPERIMENTS["transfer"]).endswith(", after a 10-min run on deepmimic:walk,run)")
+
+
 def test_the_command_prints_each_variant_and_the_json(calls: list[list[str]], tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]):
     from supertrack.cli import main
