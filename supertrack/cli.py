@@ -329,7 +329,7 @@ def _steered_character(run, args: argparse.Namespace):
 
     matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
                             search_every=args.search_every)
-    return SteeredCharacter(run, matcher)
+    return SteeredCharacter(run, matcher, ghost=args.ghost)
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -346,8 +346,8 @@ def cmd_render(args: argparse.Namespace) -> None:
         if not args.out.lower().endswith(".png"):
             raise SupertrackError("--at picks a strip's moments: give a .png --out")
     if args.control:
-        if args.clip or at or args.ghost:
-            raise SupertrackError("--control renders the steered controller: no --clip, --at or --ghost")
+        if args.clip or at:
+            raise SupertrackError("--control renders the steered controller: no --clip or --at")
         from supertrack.control.matcher import RandomPlayer
         from supertrack.viz.video import render_steered
 
@@ -384,9 +384,8 @@ def cmd_view(args: argparse.Namespace) -> None:
     from supertrack.viz.view import Viewer
 
     _setup_threads(1)
-    if args.control and (args.data or args.clip or args.ghost):
-        raise SupertrackError("--control steers a motion-matching controller on its database: no --data, --clip or "
-                              "--ghost")
+    if args.control and (args.data or args.clip):
+        raise SupertrackError("--control steers a motion-matching controller on its database: no --data or --clip")
     run = open_run(args.run, args.control or args.data, getattr(args, "checkpoint", None), world=_world_changes(args))
     if run.data_note:
         print(f"note: {run.data_note}", flush=True)

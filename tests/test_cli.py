@@ -179,12 +179,13 @@ def test_a_bad_set_value_is_one_error_line_naming_the_key(capsys: pytest.Capture
 
 
 
-def test_the_ghosts_place_is_not_for_the_steered_controller(capsys: pytest.CaptureFixture[str], tmp_path: Path):
-    """render and view --control draw the controller's pose as the ghost: --ghost with it is one error line, exit 2."""
+def test_the_steered_controller_takes_no_clip(capsys: pytest.CaptureFixture[str], tmp_path: Path):
+    """render and view --control track the controller, not a clip: --clip with it is one error line, exit 2
+    (--ghost is taken: the controller's pose is drawn there)."""
     run = str(tmp_path / "run")
     for argv in (["render", run, "--out", str(tmp_path / "x.mp4")], ["view", run]):
-        line = expect_error(capsys, [*argv, "--control", "db", "--ghost", "world"])
-        assert "--control" in line and "--ghost" in line
+        line = expect_error(capsys, [*argv, "--control", "db", "--clip", "walk", "--ghost", "world"])
+        assert "--control" in line and "--clip" in line and "--ghost" not in line
 
 
 DEEPMIMIC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "deepmimic"

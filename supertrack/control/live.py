@@ -8,7 +8,9 @@ comes, then velocities by central differences, so the controller runs one frame 
 frame tracked.
 :class:`SteeredCharacter` is :class:`~supertrack.viz.live.LiveCharacter` with that reference in
 place of the run's clips: ``steer()`` sets the stick; after a fall the character is put back into
-the controller's pose of the moment (the controller walks on).
+the controller's pose of the moment (the controller walks on). Its ghost is the controller's pose,
+drawn where the live character's is (:mod:`supertrack.viz.ghost`): on flat ground, on the character,
+since a flat-trained policy tracks the pose, not the controller's place, and drifts away from it.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -26,6 +29,7 @@ from supertrack.control.trajectory import stick_velocity
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.mocap.skeleton import forward_kinematics
+from supertrack.viz.ghost import placed
 from supertrack.viz.live import LiveCharacter
 
 WALK_SPEED = 1.0  # m/s with the stick held; the scripted player's (RandomPlayer) slowest and fastest speeds,
@@ -90,9 +94,9 @@ class SteeredCharacter(LiveCharacter):
     """See the module docstring. ``run`` must be on the controller's skeleton (``open_run(path,
     database_spec)`` checks that and gives the reference of the database's takes)."""
 
-    def __init__(self, run: Run, matcher: MotionMatcher, seed: int = 0):
+    def __init__(self, run: Run, matcher: MotionMatcher, seed: int = 0, ghost: str | None = None):
         self.reference = ControlledReference(matcher, run.character)
-        super().__init__(run, None, seed)
+        super().__init__(run, None, seed, ghost)
 
     @property
     def clips(self) -> list[str]:
@@ -123,6 +127,7 @@ class SteeredCharacter(LiveCharacter):
         ref.advance()
         self.shard.track(ref.now, ref.next)
 
-    def ghost(self):
-        k = self.reference.now.kin
-        return k.pos[0].double().numpy(), k.rot[0].double().numpy()
+    def ghost(self) -> tuple[np.ndarray, np.ndarray]:
+        """The controller's pose now, as :meth:`bodies`, at :attr:`ghost_place`."""
+        k = placed(self.reference.now.kin[0], self.shard.sim[0], self.ghost_place)
+        return k.pos.double().numpy(), k.rot.double().numpy()

@@ -132,21 +132,23 @@ def render_steered(live, out: str | Path, seconds: float, player, width: int = 6
                    progress=None) -> Path:
     """A :class:`~supertrack.control.live.SteeredCharacter` (``live``) whose controller ``player``
     drives (what asks for ``(velocity [2], facing)`` each frame: the scripted RandomPlayer), the
-    controller's pose as the ghost; after a fall it starts again in the controller's pose."""
+    controller's pose as the ghost, drawn at ``live.ghost_place``; after a fall it starts again in the
+    controller's pose."""
     run = live.run
     gym = run.config.gym
     scene = Scene(run.character, 1, width, height, [GHOST_RGBA], terrain=gym.terrain, boxes=gym.boxes)
     every = max(1, int(round(live.fps / VIDEO_FPS)))
     frames = []
+    where = "on the character" if live.ghost_place == "character" else "in the world"
     with _rendering(scene, frames, progress):
         for i in range(int(seconds * live.fps)):
             vel, facing = player()
             live.ask(vel, facing)
             live.step()
             if i % every == 0:
-                scene.set_puppet(0, live.reference.now.kin[0])
+                scene.set_puppet(0, placed(live.reference.now.kin[0], live.shard.sim[0], live.ghost_place))
                 label = (f"steered: {float(vel.norm()):.1f} m/s towards {math.degrees(float(facing)):4.0f} deg   "
-                         f"t = {(i + 1) / live.fps:5.2f} s   falls {live.falls}   (ghost: the controller)")
+                         f"t = {(i + 1) / live.fps:5.2f} s   falls {live.falls}   (ghost: the controller, {where})")
                 frames.append(scene.frame(_qpos(live.shard), label, t=(i + 1) / live.fps))
             if progress is not None and (i + 1) % int(5 * live.fps) == 0:
                 progress(f"  {(i + 1) / live.fps:.0f} s rendered, {live.falls} falls")

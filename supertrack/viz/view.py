@@ -148,7 +148,6 @@ class Viewer:
         follow = gui.add_checkbox("follow camera", initial_value=True)
         ghost = gui.add_checkbox("show the mocap ghost", initial_value=True)
         on_character = gui.add_checkbox("the ghost on the character", initial_value=live.ghost_place == "character",
-                                        visible=not hasattr(live, "steer"),
                                         hint="moved on the ground onto the simulated root, turned to its heading: "
                                              "the pose the policy tracks; off, the ghost is where the mocap is (on "
                                              "flat ground the character drifts away from it)")

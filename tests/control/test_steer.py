@@ -52,9 +52,9 @@ def test_the_reference_runs_on_the_controllers_poses_without_seams():
 
 def test_the_steered_character_tracks_the_controller_and_restarts_in_its_pose(untrained_run):
     """The character starts in the controller's pose (root above the ghost's, by at most the lift that clears the
-    floor); each step the shard tracks the controller's next frame and the ghost is the controller's pose now;
-    a fall puts the character back into the controller's pose of that moment, which has walked on."""
-    live = SteeredCharacter(untrained_run, _matcher())
+    floor); each step the shard tracks the controller's next frame and the ghost (in the world) is the controller's
+    pose now; a fall puts the character back into the controller's pose of that moment, which has walked on."""
+    live = SteeredCharacter(untrained_run, _matcher(), ghost="world")
     assert live.clips == ["motion matching (steered)"]
 
     def at_ghost() -> None:
@@ -79,6 +79,26 @@ def test_the_steered_character_tracks_the_controller_and_restarts_in_its_pose(un
             break
     assert live.falls == 1 and live.alive_s == 0.0
     at_ghost()
+
+
+def test_the_steered_ghost_is_drawn_on_the_character_on_flat_ground(untrained_run):
+    """On flat ground the controller's pose is drawn on the character by default (as a clip's is): its root
+    above the simulated root, at the controller's heights, turned about the vertical only; in the world, it is
+    the controller's pose itself. The character has walked off the controller's line by then."""
+    live = SteeredCharacter(untrained_run, _matcher())
+    assert live.ghost_place == "character"
+    live.steer(torch.tensor([0.0, -1.0]))
+    for _ in range(30):
+        assert live.step()
+    live.shard.sim.pos[0, :, 0] += 0.5  # as if the character had drifted off the controller's line
+    pos, rot = live.ghost()
+    now = live.reference.now.kin
+    sim = live.bodies()[0]
+    assert np.allclose(pos[0, :2], sim[0, :2], atol=1e-6) and np.allclose(pos[:, 2], now.pos[0, :, 2], atol=1e-6)
+    assert np.allclose(np.linalg.norm(pos - pos[:1], axis=-1), np.linalg.norm(now.pos[0] - now.pos[0, :1], axis=-1),
+                       atol=1e-6)  # a rigid motion: the pose is the controller's
+    live.ghost_place = "world"
+    assert np.allclose(live.ghost()[0], now.pos[0].double().numpy())
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install chromium)")
