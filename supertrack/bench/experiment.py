@@ -61,7 +61,7 @@ class Experiment:
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("policy-lag", (Variant("lag 1", ("policy_lag=1",)), Variant("lag 15", ("policy_lag=15",)),
                               Variant("lag 100", ("policy_lag=100",))),
-               "Fig. 11: SuperTrack learns as fast with the gym's policy 15 or 100 updates old as with 1."),
+               "Fig. 11 (§5.1.6): SuperTrack learns as fast with the gym's policy 15 or 100 updates old as with 1."),
     Experiment("episode-drop", (Variant("keep 100%", ("keep_fraction=1.0",)),
                                 Variant("keep 30%", ("keep_fraction=0.3",)),
                                 Variant("PPO keep 100%", ("keep_fraction=1.0",), "ppo"),
@@ -74,17 +74,19 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                minutes=7.5),
     Experiment("targets", (Variant("offsets", ("gym.targets=offset",)),
                            Variant("absolute", ("gym.targets=absolute",))),
-               "Fig. 14: offsets from the mocap learn much faster than absolute PD targets."),
+               "Fig. 15 (§6.2): offsets from the mocap learn faster and track more accurately than absolute PD "
+               "targets."),
     Experiment("world-model", (Variant("accelerations", ("world_model.predicts=acceleration",)),
                                Variant("velocities", ("world_model.predicts=velocity",))),
-               "Fig. 14, 15: a world model of accelerations predicts better open loop and trains a better policy "
-               "than one of velocities.", open_loop=True),
+               "Fig. 15 (§6.3): a world model that predicts accelerations trains a better policy than one that "
+               "predicts velocities (its open-loop rollouts: Fig. 14).", open_loop=True),
     Experiment("windows", tuple(Variant(f"window {w}", (f"policy.window={w}",)) for w in (8, 16, 32, 64)),
-               "Fig. 15: policy windows of 16 and 32 train well; 64 is unstable.", minutes=7.5),
+               "Fig. 15 (§6.1): a policy window of 64 makes training unstable; 32 (the world model's 8) is "
+               "stable on every task.", minutes=7.5),
     Experiment("target-velocity", (Variant("with", ("gym.target_velocity=true",)),
                                    Variant("without", ("gym.target_velocity=false",))),
-               "§5.1 (the simulators): SuperTrack also learns where PD has no target velocity term "
-               "(the Havok/Bullet case)."),
+               "Fig. 9 (§5.1.3, the simulators): SuperTrack's final performance is about the same where PD has no "
+               "target velocity term (the Havok/Bullet case)."),
     Experiment("imbalance", (),
                "Fig. 11: with walk drawn 10x as often as the other clips, SuperTrack still learns the rare "
                "clips; PPO learns mostly to walk.",
