@@ -893,11 +893,12 @@ def cmd_experiment(args: argparse.Namespace) -> None:
                                             for m in METHODS) + " (normalised episode length)")
     for label, r in result.get("variants", {}).items():
         f = r["final"] or {}
+        half = r["minutes_to_0.5_median"]
         print(f"  {label}: final episode length {f.get('normalized_episode_length_median', float('nan')):.3f} "
               f"(worst {f.get('normalized_episode_length_worst', float('nan')):.3f}), survival at 10 s "
               f"{f.get('survival_10s_median', float('nan')):.2f}, joint rotation error "
-              f"{f.get('rot_err_rad_median', float('nan')):.3f} rad; first >= 0.5 at "
-              f"{r['minutes_to_0.5_median']} min")
+              f"{f.get('rot_err_rad_median', float('nan')):.3f} rad; "
+              + (f"first >= 0.5 at {half:.2f} min" if half is not None else "never >= 0.5"))
         for seed, ol in r.get("open_loop", {}).items():
             print(f"    {seed} world model open loop: {ol['pos_err_m_8']:.4f} m after 8 frames, "
                   f"{ol.get('pos_err_m_32', float('nan')):.4f} m after 32 (x{ol['ratio_8']:.2f} of constant velocity "

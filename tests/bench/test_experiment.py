@@ -95,9 +95,14 @@ def test_the_command_prints_each_variant_and_the_json(calls: list[list[str]], tm
 
     assert main(["experiment", "targets", "--minutes", "2", "--out", str(tmp_path), "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
-    assert any(line.startswith("  offsets: final episode length 0.502") for line in out)
+    assert any(line.startswith("  offsets: final episode length 0.502") and line.endswith("first >= 0.5 at 2.01 min")
+               for line in out)
     assert any(line.startswith("  absolute: final episode length") for line in out)
     assert json.loads(out[-1])["variants"]["absolute"]["sets"] == ["gym.targets=absolute"]
+    assert main(["experiment", "targets", "--minutes", "1", "--out", str(tmp_path / "short")]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert any(line.startswith("  offsets: final episode length 0.25") and line.endswith("; never >= 0.5")
+               for line in out)
 
 
 def test_transfer_trains_a_base_then_starts_variants_from_it(calls: list[list[str]], tmp_path: Path):
