@@ -305,9 +305,9 @@ def _eval_plots(result: dict, args: argparse.Namespace, name: str) -> None:
     folder = Path(args.run)
     other = result.get("data_note") is not None  # data the run was not trained on: plots of their own
     tag = ("" if name == "trained" else f"_{name}") + (f"_{_data_tag(args.data)}" if other else "")
-    if getattr(args, "checkpoint", None):
-        tag += "_" + re.sub(r"[^A-Za-z0-9_+.-]+", "_", Path(args.checkpoint).stem)
-    if getattr(args, "raw_policy", False):
+    if args.checkpoint:
+        tag += "_" + _file_part(Path(args.checkpoint).stem)
+    if args.raw_policy:
         tag += "_raw"
     if args.per_clip:
         result["per_clip_png"] = str(plot_per_clip(result, folder / f"per_clip{tag}.png",
@@ -609,7 +609,13 @@ def _data_tag(spec: str) -> str:
     ``deepmimic_walk``), options and all."""
     base, _, options = spec.partition("#")
     stem = Path(base).stem if ("/" in base or "." in base) else base
-    return re.sub(r"[^A-Za-z0-9_+.-]+", "_", stem + ("_" + options if options else "")).strip("_")[:60]
+    return _file_part(stem + ("_" + options if options else ""))[:60]
+
+
+def _file_part(text: str) -> str:
+    """``text`` as a part of a file name: every run of other characters than letters, digits and ``_+.-``
+    one ``_``, none at the ends."""
+    return re.sub(r"[^A-Za-z0-9_+.-]+", "_", text).strip("_")
 
 
 def _slug(data: str) -> str:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from collections import deque
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -29,7 +28,7 @@ from supertrack.control.trajectory import stick_velocity
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
 from supertrack.mocap.skeleton import forward_kinematics
-from supertrack.viz.ghost import placed
+from supertrack.state import BodyState
 from supertrack.viz.live import LiveCharacter
 
 WALK_SPEED = 1.0  # m/s with the stick held; the scripted player's (RandomPlayer) slowest and fastest speeds,
@@ -127,7 +126,6 @@ class SteeredCharacter(LiveCharacter):
         ref.advance()
         self.shard.track(ref.now, ref.next)
 
-    def ghost(self) -> tuple[np.ndarray, np.ndarray]:
-        """The controller's pose now, as :meth:`bodies`, at :attr:`ghost_place`."""
-        k = placed(self.reference.now.kin[0], self.shard.sim[0], self.ghost_place)
-        return k.pos.double().numpy(), k.rot.double().numpy()
+    def reference_bodies(self) -> BodyState:
+        """The controller's pose now (the ghost's, placed by :meth:`ghost_bodies`): ``[B]``, world."""
+        return self.reference.now.kin[0]

@@ -160,7 +160,15 @@ class LiveCharacter:
         s = self.shard.sim
         return s.pos[0].double().numpy(), s.rot[0].double().numpy()
 
+    def reference_bodies(self) -> BodyState:
+        """The reference's bodies at the character's frame, where the mocap has them: ``[B]``, world."""
+        return self.shard.kinematic(0).kin[0]
+
+    def ghost_bodies(self) -> BodyState:
+        """:meth:`reference_bodies` drawn at :attr:`ghost_place` (:func:`supertrack.viz.ghost.placed`)."""
+        return placed(self.reference_bodies(), self.shard.sim[0], self.ghost_place)
+
     def ghost(self) -> tuple[np.ndarray, np.ndarray]:
-        """The reference's bodies at the character's frame, as :meth:`bodies`, at :attr:`ghost_place`."""
-        k = placed(self.shard.kinematic(0).kin[0], self.shard.sim[0], self.ghost_place)
+        """:meth:`ghost_bodies` as :meth:`bodies`: positions ``[B, 3]`` and rotations ``[B, 4]``, world."""
+        k = self.ghost_bodies()
         return k.pos.double().numpy(), k.rot.double().numpy()

@@ -146,7 +146,7 @@ def render_steered(live, out: str | Path, seconds: float, player, width: int = 6
             live.ask(vel, facing)
             live.step()
             if i % every == 0:
-                scene.set_puppet(0, placed(live.reference.now.kin[0], live.shard.sim[0], live.ghost_place))
+                scene.set_puppet(0, live.ghost_bodies())
                 label = (f"steered: {float(vel.norm()):.1f} m/s towards {math.degrees(float(facing)):4.0f} deg   "
                          f"t = {(i + 1) / live.fps:5.2f} s   falls {live.falls}   (ghost: the controller, {where})")
                 frames.append(scene.frame(_qpos(live.shard), label, t=(i + 1) / live.fps))
