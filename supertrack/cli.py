@@ -11,13 +11,13 @@ import dataclasses
 import json
 import math
 import os
-import re
 import statistics
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from supertrack.errors import SupertrackError
+from supertrack.names import file_part
 
 DEFAULT_DATA = "deepmimic:walk"
 RUN_DEFINING = ("data", "preset", "seed", "characters")  # fixed by a run's config.yaml: refused with --resume
@@ -306,7 +306,7 @@ def _eval_plots(result: dict, args: argparse.Namespace, name: str) -> None:
     other = result.get("data_note") is not None  # data the run was not trained on: plots of their own
     tag = ("" if name == "trained" else f"_{name}") + (f"_{_data_tag(args.data)}" if other else "")
     if args.checkpoint:
-        tag += "_" + _file_part(Path(args.checkpoint).stem)
+        tag += "_" + file_part(Path(args.checkpoint).stem)
     if args.raw_policy:
         tag += "_raw"
     if args.per_clip:
@@ -609,13 +609,7 @@ def _data_tag(spec: str) -> str:
     ``deepmimic_walk``), options and all."""
     base, _, options = spec.partition("#")
     stem = Path(base).stem if ("/" in base or "." in base) else base
-    return _file_part(stem + ("_" + options if options else ""))[:60]
-
-
-def _file_part(text: str) -> str:
-    """``text`` as a part of a file name: every run of other characters than letters, digits and ``_+.-``
-    one ``_``, none at the ends."""
-    return re.sub(r"[^A-Za-z0-9_+.-]+", "_", text).strip("_")
+    return file_part(stem + ("_" + options if options else ""))[:60]
 
 
 def _slug(data: str) -> str:
@@ -754,18 +748,10 @@ def cmd_control_record(args: argparse.Namespace) -> None:
           f"{time.monotonic() - t0:.1f} s; train on it with: supertrack train --data {path}")
 
 
-def _experiment_line(e) -> str:
-    """One experiment for ``experiment --help``: its arms and its defaults, e.g. ``policy-lag (lag 1 / lag
-    15 / lag 100: 1 seed x 10 min on deepmimic:walk)``."""
-    arms = "SuperTrack against PPO" if e.kind == "compare" else " / ".join(v.label for v in e.variants)
-    base = f", after a {e.base_minutes:g}-min run on {e.base_data}" if e.base_data else ""
-    return f"{e.name} ({arms}: {e.seeds} seed{'s' if e.seeds > 1 else ''} x {e.minutes:g} min on {e.data}{base})"
-
-
 def _add_experiment_parser(sub) -> None:
     from supertrack.bench.experiment import EXPERIMENTS
 
-    listing = "; ".join(_experiment_line(e) for e in EXPERIMENTS.values())
+    listing = "; ".join(e.describe() for e in EXPERIMENTS.values())
     xp = sub.add_parser("experiment", help="one of the paper's experiments at this machine's scale",
                         description=f"Experiments, with their defaults: {listing}. Each variant is trained and "
                                     "evaluated by bench learning; NAME.json and NAME.png go into --out.")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from supertrack.bench.compare import _cli, _last_json, _stream
 from supertrack.bench.learning import bench_learning, figures, median_and_worst
 from supertrack.bench.machine import machine_info
 from supertrack.errors import SupertrackError
+from supertrack.names import file_part
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,14 @@ class Experiment:
     open_loop: bool = False  # also each seed's world model open loop (bench world-model: 8 and 32 frames)
     # "compare": no variants; SuperTrack against PPO (bench compare, one seed), each evaluated per clip.
     kind: str = "learning"
+
+    def describe(self) -> str:
+        """Its arms and its defaults, one line (``experiment --help``), e.g. ``policy-lag (lag 1 / lag 15 /
+        lag 100: 1 seed x 10 min on deepmimic:walk)``."""
+        arms = "SuperTrack against PPO" if self.kind == "compare" else " / ".join(v.label for v in self.variants)
+        base = f", after a {self.base_minutes:g}-min run on {self.base_data}" if self.base_data else ""
+        seeds = f"{self.seeds} seed{'s' if self.seeds > 1 else ''}"
+        return f"{self.name} ({arms}: {seeds} x {self.minutes:g} min on {self.data}{base})"
 
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
@@ -100,10 +108,6 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                "transfers too.",
                data="deepmimic:jog,zombie_walk,stealthy_walk", minutes=5.0, base_data="deepmimic:walk,run"),
 )}
-
-
-def _folder(label: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")
 
 
 def _cached_run(cmd: list[str], cached: Path, tag: str, progress, keep=lambda res: res) -> dict:
@@ -184,12 +188,12 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
         sets = (common if v.method == "supertrack" else []) + [item.replace("{base}", str(base)) for item in v.sets]
         progress(f"[{name}] variant {i + 1} of {len(exp.variants)}: {v.label} ({' '.join(sets) or 'defaults'}), "
                  f"{seeds} seed(s) x {minutes:g} min on {data}" + (" (PPO)" if v.method == "ppo" else ""))
-        res = bench_learning(data, minutes, seeds, out / _folder(v.label), sets,
+        res = bench_learning(data, minutes, seeds, out / file_part(v.label), sets,
                              snapshot_minutes=min(exp.snapshot_minutes, minutes), episodes=episodes,
                              method=v.method, progress=progress)
         finals = {seed: s["final"] for seed, s in res["per_seed"].items()}  # each seed's last checkpoint
         results[v.label] = {
-            "sets": sets, "method": v.method, "folder": str(out / _folder(v.label)), "summary": res["summary"],
+            "sets": sets, "method": v.method, "folder": str(out / file_part(v.label)), "summary": res["summary"],
             "final": median_and_worst(list(finals.values())),
             "minutes_to_0.5_median": res["minutes_to_0.5_median"],
             "minutes_to_0.95_median": res["minutes_to_0.95_median"],
@@ -197,7 +201,7 @@ def run_experiment(name: str, out: str | Path, minutes: float | None = None, see
             "final_per_seed": finals,
         }
         if exp.open_loop:
-            results[v.label]["open_loop"] = {seed: _open_loop(out / _folder(v.label) / seed, progress)
+            results[v.label]["open_loop"] = {seed: _open_loop(out / file_part(v.label) / seed, progress)
                                              for seed in res["per_seed"]}
     from supertrack.eval.plots import plot_experiment
 

@@ -80,13 +80,11 @@ def test_an_unknown_experiment_lists_the_known(tmp_path: Path):
 def test_the_help_lists_each_experiments_arms_and_defaults():
     """`experiment --help` names each experiment's arms, seeds, minutes and data (not a count of variants:
     imbalance has none, it compares two methods)."""
-    from supertrack.cli import _experiment_line
-
-    assert _experiment_line(xp.EXPERIMENTS["policy-lag"]) == (
+    assert xp.EXPERIMENTS["policy-lag"].describe() == (
         "policy-lag (lag 1 / lag 15 / lag 100: 1 seed x 10 min on deepmimic:walk)")
-    assert _experiment_line(xp.EXPERIMENTS["seeds"]).endswith(": 3 seeds x 7.5 min on deepmimic:walk)")
-    assert _experiment_line(xp.EXPERIMENTS["imbalance"]).startswith("imbalance (SuperTrack against PPO: 1 seed x 15")
-    assert _experiment_line(xp.EXPERIMENTS["transfer"]).endswith(", after a 10-min run on deepmimic:walk,run)")
+    assert xp.EXPERIMENTS["seeds"].describe().endswith(": 3 seeds x 7.5 min on deepmimic:walk)")
+    assert xp.EXPERIMENTS["imbalance"].describe().startswith("imbalance (SuperTrack against PPO: 1 seed x 15")
+    assert xp.EXPERIMENTS["transfer"].describe().endswith(", after a 10-min run on deepmimic:walk,run)")
 
 
 def test_the_command_prints_each_variant_and_the_json(calls: list[list[str]], tmp_path: Path,
