@@ -320,16 +320,17 @@ def _eval_plots(result: dict, args: argparse.Namespace, name: str) -> None:
     print("wrote " + ", ".join(result[k] for k in ("per_clip_png", "survival_png", "training_png") if k in result))
 
 
-def _steered_character(run, args: argparse.Namespace):
+def _steered_character(run, args: argparse.Namespace, anchor_halflife: float | None, ghost: str | None = None):
     """``run``'s character tracking a motion-matching controller on ``args.control`` (``--joints``,
-    ``--search-every``): what `view --control` and `render --control` drive."""
+    ``--search-every``), pulled onto the character with ``anchor_halflife`` (seconds; 0 or None: not):
+    what `view --control`, `render --control` and `bench steer` drive."""
     from supertrack.control.live import SteeredCharacter
     from supertrack.control.matcher import MotionMatcher
     from supertrack.mocap.database import load_database
 
     matcher = MotionMatcher(load_database(args.control).clips, _match_config(args.joints),
                             search_every=args.search_every)
-    return SteeredCharacter(run, matcher, ghost=args.ghost)
+    return SteeredCharacter(run, matcher, ghost=ghost, anchor_halflife=anchor_halflife or None)
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -351,7 +352,8 @@ def cmd_render(args: argparse.Namespace) -> None:
         from supertrack.control.matcher import RandomPlayer
         from supertrack.viz.video import render_steered
 
-        live = _steered_character(open_run(args.run, args.control, world=_world_changes(args)), args)
+        live = _steered_character(open_run(args.run, args.control, world=_world_changes(args)), args,
+                                  args.anchor_halflife, args.ghost)
         matcher = live.reference.matcher
         print(f"render: {args.run} tracking a motion-matching controller on {args.control}, steered by the scripted "
               f"player (seed {args.player_seed}), -> {args.out}, {args.seconds:g} s", flush=True)
@@ -396,7 +398,7 @@ def cmd_view(args: argparse.Namespace) -> None:
         print(f"view: {boxes.mass:g} kg boxes, one every {boxes.every_s:g} s (the page throws one now, or stops "
               "the clock)", flush=True)
     if args.control:
-        live = _steered_character(run, args)
+        live = _steered_character(run, args, args.anchor_halflife, args.ghost)
         matcher = live.reference.matcher
         print(f"view: steering a motion-matching controller on {args.control} ({len(matcher.db.features):,} "
               "matchable frames): keys W A S D on the page (shift runs, X stops), or its buttons", flush=True)
@@ -427,6 +429,27 @@ def cmd_render_world_model(args: argparse.Namespace) -> None:
         raise SupertrackError(f"--frames {args.frames}: one frame or more")
     path = render_world_model(open_run(args.run), args.out, frames_ahead=args.frames)
     print(f"wrote {path}")
+
+
+def cmd_bench_steer(args: argparse.Namespace) -> None:
+    from supertrack.bench.steer import bench_steer
+    from supertrack.eval.run import open_run
+
+    _setup_threads(1)
+    try:
+        halflives = [float(h) for h in args.anchor_halflife.split(",")]
+    except ValueError:
+        raise SupertrackError(f"--anchor-halflife {args.anchor_halflife!r}: seconds, comma-separated (0.5,1)") from None
+    run = open_run(args.run, args.control)
+    print(f"bench steer: {args.run} ({run.algorithm}, iteration {run.iteration}) tracking a motion-matching "
+          f"controller on {args.control}, steered by the scripted player (seed {args.player_seed}) for "
+          f"{args.seconds:g} s; no anchor, then anchor half-life {', '.join(f'{h:g}' for h in halflives)} s",
+          flush=True)
+    r = bench_steer(lambda h: _steered_character(run, args, h), halflives, args.seconds, args.player_seed,
+                    args.settle, progress=lambda m: print(m, flush=True))
+    print(f"machine: {r['machine']['cpu']}, {r['machine']['threads']} thread(s)")
+    if args.json:
+        print(json.dumps(r))
 
 
 def cmd_bench_control(args: argparse.Namespace) -> None:
@@ -1032,6 +1055,9 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--joints", default=None, help="with --control: HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT "
                                                    "(default LaFAN1's)")
     rd.add_argument("--search-every", type=int, default=10, help="with --control: frames between searches (default 10)")
+    rd.add_argument("--anchor-halflife", type=float, default=1.0, metavar="S",
+                    help="with --control: the controller is pulled onto the character, its gap in place and heading "
+                         "halving every S seconds (default 1; 0: not, and the two drift apart)")
     _add_world_args(rd, "the run's own")
     rd.set_defaults(fn=cmd_render)
 
@@ -1050,6 +1076,9 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--joints", default=None, help="with --control: HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT "
                                                    "(default LaFAN1's)")
     vw.add_argument("--search-every", type=int, default=10, help="with --control: frames between searches (default 10)")
+    vw.add_argument("--anchor-halflife", type=float, default=1.0, metavar="S",
+                    help="with --control: the controller is pulled onto the character, its gap in place and heading "
+                         "halving every S seconds (default 1; 0: not, and the two drift apart)")
     _add_world_args(vw, "the run's own")
     vw.set_defaults(fn=cmd_view)
 
@@ -1076,6 +1105,23 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--joints", default=None, help="HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT (default LaFAN1's)")
     bn.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     bn.set_defaults(fn=cmd_bench_control)
+
+    bs = bench.add_parser("steer", help="how closely a run's character follows a steered motion-matching controller, "
+                                         "and the player, with and without the anchor")
+    bs.add_argument("run", help="run folder (a policy trained on a `control record` recording of the database)")
+    bs.add_argument("--control", required=True, metavar="SPEC", help="the locomotion database (BVH takes on the "
+                                                                     "run's skeleton)")
+    bs.add_argument("--seconds", type=float, default=60.0, help="seconds the player steers each arm (default 60)")
+    bs.add_argument("--player-seed", type=int, default=1,
+                    help="the player's seed (default 1: not `control record`'s 0)")
+    bs.add_argument("--anchor-halflife", default="1", metavar="S[,S...]",
+                    help="anchor half-lives to measure beside no anchor, seconds (default 1)")
+    bs.add_argument("--settle", type=float, default=1.0, metavar="S",
+                    help="follow errors over frames this long after the stick last changed (default 1 s)")
+    bs.add_argument("--search-every", type=int, default=10, help="frames between searches (default 10)")
+    bs.add_argument("--joints", default=None, help="HIPS,LEFT_HIP,RIGHT_HIP,LEFT_FOOT,RIGHT_FOOT (default LaFAN1's)")
+    bs.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    bs.set_defaults(fn=cmd_bench_steer)
 
     bi = bench.add_parser("identical", help="whether runs' checkpoints hold the same networks and optimiser states, "
                                             "to the bit (a before/after of a change in minutes)")

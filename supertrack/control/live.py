@@ -11,6 +11,14 @@ place of the run's clips: ``steer()`` sets the stick; after a fall the character
 the controller's pose of the moment (the controller walks on). Its ghost is the controller's pose,
 drawn where the live character's is (:mod:`supertrack.viz.ghost`): on flat ground, on the character,
 since a flat-trained policy tracks the pose, not the controller's place, and drifts away from it.
+
+Left alone, the two drift apart: the policy follows the controller's pose and its turns, not its place
+on the ground, so the character's small errors add up (metres and tens of degrees in a minute of
+steering), and the player steers the controller, not the character. With an anchor half-life (the
+default of ``view --control`` and ``render --control``), after each control step the controller is
+pulled onto the simulated character on the ground (:meth:`ControlledReference.follow`): its gap in
+place and heading halves every half-life. The pull is a rigid motion of the controller and of the
+poses it has given, so the pose the policy tracks, in its own frame, and its velocities are unchanged.
 """
 
 from __future__ import annotations
@@ -23,12 +31,14 @@ from torch import Tensor
 
 from supertrack.character.character import Character
 from supertrack.character.reference import KinematicFrame, poses_on_character
-from supertrack.control.matcher import MotionMatcher
+from supertrack.control.matcher import MotionMatcher, yaw_quat
 from supertrack.control.trajectory import stick_velocity
 from supertrack.errors import SupertrackError
 from supertrack.eval.run import Run
+from supertrack.math.quat import quat_mul, quat_rotate
 from supertrack.mocap.skeleton import forward_kinematics
 from supertrack.state import BodyState
+from supertrack.viz.ghost import heading_between
 from supertrack.viz.live import LiveCharacter
 
 WALK_SPEED = 1.0  # m/s with the stick held; the scripted player's (RandomPlayer) slowest and fastest speeds,
@@ -69,6 +79,43 @@ class ControlledReference:
         self.desired_vel = velocity.double()
         self.desired_facing = torch.as_tensor(facing, dtype=torch.float64)
 
+    def gap(self, root_pos_w: Tensor, root_rot_w: Tensor) -> tuple[float, float]:
+        """How far the controller's root now is from a root at ``root_pos_w [3]``, ``root_rot_w [4]``
+        (world): ``(metres on the ground, radians of heading, signed about +z)``."""
+        kin = self.now.kin
+        distance = float((root_pos_w[:2].double() - kin.pos[0, 0, :2].double()).norm())
+        return distance, _yaw_angle(heading_between(kin.rot[0, 0].double(), root_rot_w.double()))
+
+    def follow(self, root_pos_w: Tensor, root_rot_w: Tensor, fraction: float) -> None:
+        """Pull the controller ``fraction`` (0 to 1) of the way onto a root at ``root_pos_w [3]``,
+        ``root_rot_w [4]`` (world: the simulated character's) on the ground: turned about the vertical
+        through its own root by that fraction of the heading between the two roots, and moved that
+        fraction of the way between them. The controller's ground frame, velocity and the four poses it
+        has given move alike (a rigid motion), so ``now`` and ``next`` keep their pose and velocities in
+        their own frame; heights are kept."""
+        if not 0.0 <= fraction <= 1.0:
+            raise SupertrackError(f"follow: fraction {fraction:g} is not in [0, 1]")
+        distance, angle = self.gap(root_pos_w, root_rot_w)
+        if fraction == 0.0 or (distance == 0.0 and angle == 0.0):
+            return
+        turn = torch.tensor(fraction * angle, dtype=torch.float64)
+        q = yaw_quat(turn)
+        pivot = self.now.kin.pos[0, 0].double().clone()
+        pivot[2] = 0.0
+        shift = torch.zeros(3, dtype=torch.float64)
+        shift[:2] = fraction * (root_pos_w[:2].double() - pivot[:2])
+
+        def moved(pos_w: Tensor) -> Tensor:  # [..., 3] world points, turned about the pivot and shifted
+            return quat_rotate(q.expand(*pos_w.shape[:-1], 4), pos_w.double() - pivot) + pivot + shift
+
+        m = self.matcher
+        m.origin = moved(m.origin)
+        m.yaw = m.yaw + turn
+        m.vel, m.acc = (quat_rotate(q, torch.cat([v, v.new_zeros(1)]))[:2] for v in (m.vel, m.acc))
+        self._poses = deque(((moved(pos).to(pos.dtype), quat_mul(q.expand_as(rot.double()), rot.double()).to(rot.dtype))
+                             for pos, rot in self._poses), maxlen=4)
+        self.now, self.next = self._frames()
+
     def advance(self) -> None:
         """One frame on: the controller steps with the player's input."""
         self._poses.append(self._pose())
@@ -89,12 +136,31 @@ class ControlledReference:
         return frames[0:1], frames[1:2]
 
 
+def _yaw_angle(q: Tensor) -> float:
+    """The angle (radians, in [-pi, pi]) of a rotation ``q [4]`` about +z."""
+    return math.remainder(2.0 * math.atan2(float(q[3]), float(q[0])), 2.0 * math.pi)
+
+
+def follow_fraction(halflife_s: float | None, fps: float) -> float:
+    """The share of the gap closed each frame so that it halves every ``halflife_s`` seconds (None or 0:
+    no pull)."""
+    if halflife_s is None or halflife_s == 0:
+        return 0.0
+    if halflife_s < 0:
+        raise SupertrackError(f"anchor half-life {halflife_s:g} s: 0 (no pull) or more")
+    return 1.0 - 0.5 ** (1.0 / (halflife_s * fps))
+
+
 class SteeredCharacter(LiveCharacter):
     """See the module docstring. ``run`` must be on the controller's skeleton (``open_run(path,
-    database_spec)`` checks that and gives the reference of the database's takes)."""
+    database_spec)`` checks that and gives the reference of the database's takes). ``anchor_halflife``
+    (seconds; None: none): how fast the controller is pulled onto the character."""
 
-    def __init__(self, run: Run, matcher: MotionMatcher, seed: int = 0, ghost: str | None = None):
+    def __init__(self, run: Run, matcher: MotionMatcher, seed: int = 0, ghost: str | None = None,
+                 anchor_halflife: float | None = None):
         self.reference = ControlledReference(matcher, run.character)
+        self.anchor_halflife = anchor_halflife
+        self._follow = follow_fraction(anchor_halflife, matcher.fps)
         super().__init__(run, None, seed, ghost)
 
     @property
@@ -120,9 +186,19 @@ class SteeredCharacter(LiveCharacter):
         self.frames_alive = 0
         self._predicted = None
 
+    def gap(self) -> tuple[float, float]:
+        """How far the character has drifted from the controller: ``(metres on the ground, radians of
+        heading)`` between the simulated root and the controller's (:meth:`ControlledReference.gap`)."""
+        sim = self.shard.sim
+        return self.reference.gap(sim.pos[0, 0], sim.rot[0, 0])
+
     def _tracked(self) -> None:
-        """After each control step: the controller one frame on, its frames what the shard tracks."""
+        """After each control step: the controller pulled onto the character (with an anchor), then one
+        frame on, its frames what the shard tracks."""
         ref = self.reference
+        if self._follow:
+            sim = self.shard.sim
+            ref.follow(sim.pos[0, 0], sim.rot[0, 0], self._follow)
         ref.advance()
         self.shard.track(ref.now, ref.next)
 
