@@ -112,8 +112,7 @@ class ControlledReference:
         m.origin = moved(m.origin)
         m.yaw = m.yaw + turn
         m.vel, m.acc = (quat_rotate(q, torch.cat([v, v.new_zeros(1)]))[:2] for v in (m.vel, m.acc))
-        self._poses = deque(((moved(pos).to(pos.dtype), quat_mul(q.expand_as(rot.double()), rot.double()).to(rot.dtype))
-                             for pos, rot in self._poses), maxlen=4)
+        self._poses = deque(((moved(pos), quat_mul(q.expand_as(rot), rot)) for pos, rot in self._poses), maxlen=4)
         self.now, self.next = self._frames()
 
     def advance(self) -> None:
