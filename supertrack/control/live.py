@@ -13,11 +13,12 @@ drawn where the live character's is (:mod:`supertrack.viz.ghost`): on flat groun
 since a flat-trained policy tracks the pose, not the controller's place, and drifts away from it.
 
 Left alone, the two drift apart: the policy follows the controller's pose and its turns, not its place
-on the ground, so the character's small errors add up (metres and tens of degrees in a minute of
-steering), and the player steers the controller, not the character. With an anchor half-life (the
-default of ``view --control`` and ``render --control``), after each control step the controller is
-pulled onto the simulated character on the ground (:meth:`ControlledReference.follow`): its gap in
-place and heading halves every half-life. The pull is a rigid motion of the controller and of the
+on the ground, so the character's small errors add up (`bench steer`, 2 minutes of the scripted
+player on LaFAN1 walk: a median gap of 3.8 m and 53 degrees, up to 20 m), and the player steers the
+controller, not the character. With an anchor half-life (the default of ``view --control`` and
+``render --control``), after each control step the controller is pulled onto the simulated character
+on the ground (:meth:`ControlledReference.follow`): its gap in place and heading halves every
+half-life. The pull is a rigid motion of the controller and of the
 poses it has given, so the pose the policy tracks, in its own frame, and its velocities are unchanged.
 """
 
