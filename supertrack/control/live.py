@@ -13,13 +13,13 @@ drawn where the live character's is (:mod:`supertrack.viz.ghost`): on flat groun
 since a flat-trained policy tracks the pose, not the controller's place, and drifts away from it.
 
 Left alone, the two drift apart: the policy follows the controller's pose and its turns, not its place
-on the ground, so the character's small errors add up (`bench steer`, 2 minutes of the scripted
+on the ground, so the character's small errors add up (``bench steer``, 2 minutes of the scripted
 player on LaFAN1 walk: a median gap of 3.8 m and 53 degrees, up to 20 m), and the player steers the
 controller, not the character. With an anchor half-life (the default of ``view --control`` and
 ``render --control``), after each control step the controller is pulled onto the simulated character
 on the ground (:meth:`ControlledReference.follow`): its gap in place and heading halves every
-half-life. The pull is a rigid motion of the controller and of the
-poses it has given, so the pose the policy tracks, in its own frame, and its velocities are unchanged.
+half-life. The pull is a rigid motion of the controller and of the poses it has given, so the pose
+the policy tracks, in its own frame, and its velocities are unchanged.
 """
 
 from __future__ import annotations
@@ -113,7 +113,8 @@ class ControlledReference:
         m.origin = moved(m.origin)
         m.yaw = m.yaw + turn
         m.vel, m.acc = (quat_rotate(q, torch.cat([v, v.new_zeros(1)]))[:2] for v in (m.vel, m.acc))
-        self._poses = deque(((moved(pos), quat_mul(q.expand_as(rot), rot)) for pos, rot in self._poses), maxlen=4)
+        self._poses = deque(((moved(pos), quat_mul(q.expand_as(rot), rot)) for pos, rot in self._poses),
+                            maxlen=self._poses.maxlen)
         self.now, self.next = self._frames()
 
     def advance(self) -> None:
