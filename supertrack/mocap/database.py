@@ -15,6 +15,7 @@ import torch
 
 from supertrack.errors import SupertrackError
 from supertrack.mocap import bvh, deepmimic
+from supertrack.mocap.mirror import mirror_clip
 from supertrack.mocap.skeleton import Clip, Skeleton, make_seamless, resample, resample_at, y_up_to_z_up
 from supertrack.mocap.sources import DataSource, Progress, combine, resolve_each
 from supertrack.mocap.spec import split_weighted
@@ -162,7 +163,7 @@ def cut_clip(clip: Clip, start_s: float, end_s: float | None) -> Clip:
 
 def load_database(spec: str | list[str], units: str | None = None, progress: Progress = print) -> Database:
     """Resolve a data spec (see :func:`supertrack.mocap.sources.resolve`, and
-    :mod:`supertrack.mocap.spec` for ``#exclude=``, ``#seconds=`` and the weights) and load every
+    :mod:`supertrack.mocap.spec` for ``#exclude=``, ``#seconds=``, ``#mirror`` and the weights) and load every
     clip. A clip's sampling weight is its duration times its spec's weight."""
     specs = [spec] if isinstance(spec, str) else list(spec)
     parsed = [item for s in specs for item in split_weighted(str(s))]
@@ -187,6 +188,8 @@ def load_database(spec: str | list[str], units: str | None = None, progress: Pro
                 continue
             if opts.cut:
                 clip = cut_clip(clip, opts.start_s, opts.end_s)
+            if opts.mirror:
+                clip, words = mirror_clip(clip), words | {"mirror"}
             if (path, clip.name) in seen:
                 continue
             seen.add((path, clip.name))

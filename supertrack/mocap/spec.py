@@ -9,6 +9,9 @@
   of motion as from the others (the default draws every second of every clip alike); after
   ``deepmimic:``, ``NAME*W`` weighs one clip of the list, e.g. ``deepmimic:walk*10,run,jump``
   (a clip named twice keeps its first weight);
+- ``#mirror``: each clip with left and right swapped, reflected across the world's x-z plane (see
+  :mod:`supertrack.mocap.mirror`), named ``name[mirror]`` and tagged ``mirror``: motion of the same
+  skeleton that a policy trained on the plain clips never saw, e.g. ``../shared/data/lafan1#mirror``;
 - ``#tag=NAME,NAME``: give this spec's clips these tags too (in lower case), for ``#exclude=`` and
   for the figures per tag of ``eval --per-clip``, e.g. ``deepmimic:walk,run#tag=locomotion``.
 
@@ -25,7 +28,8 @@ from dataclasses import dataclass
 
 from supertrack.errors import SupertrackError
 
-KEYS = ("exclude", "seconds", "weight", "tag")
+KEYS = ("exclude", "seconds", "weight", "tag", "mirror")
+_FLAGS = ("mirror",)  # options without a value
 _SCHEME = "deepmimic:"
 _WEIGHTED = re.compile(r"^(?P<name>[^*]+)\*(?P<weight>[^*]+)$")  # NAME*W in a deepmimic: list
 
@@ -40,6 +44,7 @@ class SpecOptions:
     end_s: float | None = None
     weight: float = 1.0  # of the starts drawn per second of these clips, against the others'
     tags: frozenset[str] = frozenset()
+    mirror: bool = False  # left and right swapped, see supertrack.mocap.mirror
 
     @property
     def cut(self) -> bool:
@@ -54,13 +59,16 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
     tags: set[str] = set()
     span: tuple[float, float | None] = (0.0, None)
     weight = 1.0
+    mirror = False
     seen = set()
     for part in parts:
         key, eq, value = part.partition("=")
         key = key.strip().lower()
-        if key not in KEYS or not eq:
+        if key in _FLAGS and eq:
+            raise SupertrackError(f"data spec '{spec}': #{key} takes no value (write '#{key}', not '#{part}')")
+        if key not in KEYS or (not eq and key not in _FLAGS):
             raise SupertrackError(f"data spec '{spec}': '#{part}' is not an option; known: "
-                                  + ", ".join(f"#{k}=..." for k in KEYS))
+                                  + ", ".join(f"#{k}" if k in _FLAGS else f"#{k}=..." for k in KEYS))
         if key in seen:
             raise SupertrackError(f"data spec '{spec}': #{key}= is given twice")
         seen.add(key)
@@ -69,11 +77,13 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
             if not named:
                 raise SupertrackError(f"data spec '{spec}': #{key}= names no tag")
             exclude, tags = (named, tags) if key == "exclude" else (exclude, named)
+        elif key == "mirror":
+            mirror = True
         elif key == "weight":
             weight = _weight(spec, f"#weight={value}", value)
         else:
             span = _seconds(spec, value)
-    return base.strip(), SpecOptions(frozenset(exclude), *span, weight, frozenset(tags))
+    return base.strip(), SpecOptions(frozenset(exclude), *span, weight, frozenset(tags), mirror)
 
 
 def split_weighted(spec: str) -> list[tuple[str, SpecOptions]]:
