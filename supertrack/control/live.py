@@ -63,7 +63,7 @@ class ControlledReference:
         self.desired_facing = matcher.yaw.clone()  # rad about +z
         # The last four output poses: frames t - 1 .. t + 2, so that t and t + 1 have central differences.
         self._poses: deque[tuple[Tensor, Tensor]] = deque(maxlen=4)
-        for _ in range(4):
+        while len(self._poses) < self._poses.maxlen:
             self._poses.append(self._pose())
         self.now, self.next = self._frames()
 
