@@ -15,6 +15,7 @@ import torch
 
 from supertrack.errors import SupertrackError
 from supertrack.mocap import bvh, deepmimic
+from supertrack.mocap.mirror import TAG as MIRROR_TAG
 from supertrack.mocap.mirror import mirror_clip
 from supertrack.mocap.skeleton import Clip, Skeleton, make_seamless, resample, resample_at, y_up_to_z_up
 from supertrack.mocap.sources import DataSource, Progress, combine, resolve_each
@@ -189,7 +190,7 @@ def load_database(spec: str | list[str], units: str | None = None, progress: Pro
             if opts.cut:
                 clip = cut_clip(clip, opts.start_s, opts.end_s)
             if opts.mirror:
-                clip, words = mirror_clip(clip), words | {"mirror"}
+                clip, words = mirror_clip(clip), words | {MIRROR_TAG}
             if (path, clip.name) in seen:
                 continue
             seen.add((path, clip.name))

@@ -27,7 +27,9 @@ from supertrack.mocap.skeleton import Clip, Skeleton
 WORLD_AXIS = 1  # the world reflection flips y: the plane x-z, which holds the up axis
 _WORDS = (("Left", "Right"), ("left", "right"), ("LEFT", "RIGHT"))
 _LETTER = re.compile(r"(?:^|(?<=[_.\s-]))([LlRr])(?=$|[_.\s-])")  # L_Hip, hip_l, Bip01 L Thigh
+_PREFIX = re.compile(r"^[LR](?=[A-Z])|^[lr](?=[A-Za-z])")  # a side letter glued to a word
 _SWAP = {"L": "R", "R": "L", "l": "r", "r": "l"}
+TAG = "mirrored"  # the tag of a #mirror clip (DeepMimic's own files already carry the word 'mirror')
 
 
 def _partner_names(name: str) -> list[str]:
@@ -38,15 +40,16 @@ def _partner_names(name: str) -> list[str]:
             out.append(name.replace(a, "\0").replace(b, a).replace("\0", b))
     if _LETTER.search(name):
         out.append(_LETTER.sub(lambda m: _SWAP[m[1]], name))
-    if len(name) > 3 and name[0] in "lr" and name[1:2].islower():  # CMU: lfemur / rfemur
+    if _PREFIX.match(name):  # CMU: lfemur / rfemur, LHipJoint / RHipJoint; DAZ: lThigh / rThigh
         out.append(_SWAP[name[0]] + name[1:])
     return out
 
 
 def mirror_pairs(skeleton: Skeleton) -> list[int]:
     """``σ``: for each joint, the index of its other side (itself for a joint on the middle line),
-    from the names (``Left``/``Right``, ``left_``/``right_``, ``L_``/``_R``, CMU's ``l``/``r``
-    prefix). SupertrackError when no pair is found or the pairs do not keep the tree's shape."""
+    from the names (``Left``/``Right``, ``left_``/``right_``, ``L_``/``_R``, a glued side letter:
+    ``lfemur``, ``LHipJoint``, ``rThigh``); a candidate counts only where the skeleton has that name.
+    SupertrackError when no pair is found or the pairs do not keep the tree's shape."""
     names = skeleton.names
     index = {n: j for j, n in enumerate(names)}
     sigma = []
@@ -79,25 +82,29 @@ def mirror_map(skeleton: Skeleton, tolerance: float = 0.02) -> tuple[list[int], 
     """``(σ, rest axis)``: the left/right swap and the axis of the skeleton's rest frame about which it
     is symmetric, the one that best maps each rest offset onto its pair's. SupertrackError naming the
     worst joint when even that axis misses by more than ``tolerance`` metres plus 10% of the bone,
-    or when a hinge's axis is not its pair's mirrored."""
+    when a pair's joints are of two kinds, or when a hinge's axis is not its pair's mirrored."""
     sigma = mirror_pairs(skeleton)
     offsets = skeleton.offsets.double()  # [J, 3]
     worst = []
     for axis in range(3):
         flip = torch.ones(3, dtype=torch.float64)
         flip[axis] = -1.0
-        miss = (offsets[sigma] * flip - offsets).norm(dim=-1) - 0.1 * offsets.norm(dim=-1)  # [J]
-        worst.append((float(miss.max()), int(miss.argmax()), axis))
-    miss, joint, axis = min(worst)
+        apart = (offsets[sigma] * flip - offsets).norm(dim=-1)  # [J] m
+        miss = apart - 0.1 * offsets.norm(dim=-1)  # [J] past the bone's allowance
+        worst.append((float(miss.max()), int(miss.argmax()), axis, apart))
+    miss, joint, axis, apart = min(worst, key=lambda w: w[0])
     if miss > tolerance:
         name, other = skeleton.names[joint], skeleton.names[sigma[joint]]
         raise SupertrackError(f"#mirror: the skeleton is not left/right symmetric at rest: joint {name!r} and "
                               f"{other!r} have offsets {skeleton.offsets[joint].tolist()} and "
-                              f"{skeleton.offsets[sigma[joint]].tolist()}, {miss + tolerance:.3f} m apart "
+                              f"{skeleton.offsets[sigma[joint]].tolist()}, {float(apart[joint]):.3f} m apart "
                               "after the best reflection")
     flip = torch.ones(3, dtype=torch.float64)
     flip[axis] = -1.0
     for j, dof in enumerate(skeleton.dofs):
+        if dof != skeleton.dofs[sigma[j]]:
+            raise SupertrackError(f"#mirror: {skeleton.names[j]!r} is a {dof} joint and its pair "
+                                  f"{skeleton.names[sigma[j]]!r} a {skeleton.dofs[sigma[j]]} joint")
         if dof == "hinge":
             a, b = skeleton.hinge_axes[j].double(), skeleton.hinge_axes[sigma[j]].double() * flip
             if float(torch.cross(a, b, dim=0).norm()) > 1e-6:

@@ -10,7 +10,7 @@
   ``deepmimic:``, ``NAME*W`` weighs one clip of the list, e.g. ``deepmimic:walk*10,run,jump``
   (a clip named twice keeps its first weight);
 - ``#mirror``: each clip with left and right swapped, reflected across the world's x-z plane (see
-  :mod:`supertrack.mocap.mirror`), named ``name[mirror]`` and tagged ``mirror``: motion of the same
+  :mod:`supertrack.mocap.mirror`), named ``name[mirror]`` and tagged ``mirrored``: motion of the same
   skeleton that a policy trained on the plain clips never saw, e.g. ``../shared/data/lafan1#mirror``;
 - ``#tag=NAME,NAME``: give this spec's clips these tags too (in lower case), for ``#exclude=`` and
   for the figures per tag of ``eval --per-clip``, e.g. ``deepmimic:walk,run#tag=locomotion``.
@@ -66,11 +66,13 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
         key = key.strip().lower()
         if key in _FLAGS and eq:
             raise SupertrackError(f"data spec '{spec}': #{key} takes no value (write '#{key}', not '#{part}')")
-        if key not in KEYS or (not eq and key not in _FLAGS):
+        if key in KEYS and not eq and key not in _FLAGS:
+            raise SupertrackError(f"data spec '{spec}': #{key} takes a value (#{key}=...)")
+        if key not in KEYS:
             raise SupertrackError(f"data spec '{spec}': '#{part}' is not an option; known: "
                                   + ", ".join(f"#{k}" if k in _FLAGS else f"#{k}=..." for k in KEYS))
         if key in seen:
-            raise SupertrackError(f"data spec '{spec}': #{key}= is given twice")
+            raise SupertrackError(f"data spec '{spec}': #{key}{'' if key in _FLAGS else '='} is given twice")
         seen.add(key)
         if key in ("exclude", "tag"):
             named = {t.strip().lower() for t in value.split(",") if t.strip()}  # tags match in any case

@@ -18,6 +18,7 @@ from supertrack.mocap.skeleton import Skeleton, forward_kinematics
 from supertrack.mocap.spec import SpecOptions, split_spec
 
 LAFAN_WALK = SHARED_DATA / "lafan1" / "walk4_subject1.bvh"
+CMU_131 = SHARED_DATA / "cmu" / "131_01.bvh"
 
 
 def quiet(_: str) -> None:
@@ -67,6 +68,8 @@ def test_reflect_quat_worked_case():
     (["Hips", "LeftUpLeg", "RightUpLeg", "Spine"], {1: 2}),  # LaFAN1
     (["root", "chest", "right_hip", "left_hip"], {2: 3}),  # DeepMimic
     (["root", "lhipjoint", "rhipjoint", "lowerback"], {1: 2}),  # CMU: the l/r prefix, and 'lowerback' alone
+    (["Hips", "LHipJoint", "RHipJoint", "LowerBack"], {1: 2}),  # CMU as converted to BVH (../shared/data/cmu)
+    (["hip", "lThigh", "rThigh", "abdomen"], {1: 2}),  # DAZ / Poser
     (["pelvis", "L_Hip", "R_Hip", "spine"], {1: 2}),
     (["pelvis", "hip.l", "hip.r", "spine"], {1: 2}),
     (["Bip01", "Bip01 L Thigh", "Bip01 R Thigh", "Bip01 Spine"], {1: 2}),
@@ -85,8 +88,19 @@ def test_bad_skeletons_are_refused_by_name():
     with pytest.raises(SupertrackError, match="parents"):  # a pair whose parents are not a pair
         mirror_pairs(_skeleton(["Hips", "Spine", "LeftArm", "RightArm"], [-1, 0, 0, 1], [(0, 0, 0)] * 4))
     lopsided = _skeleton(["Hips", "LeftUpLeg", "RightUpLeg"], [-1, 0, 0], [(0, 0, 0), (0.1, 0, -0.1), (-0.3, 0, -0.1)])
-    with pytest.raises(SupertrackError, match="not left/right symmetric.*'LeftUpLeg' and 'RightUpLeg'"):
+    with pytest.raises(SupertrackError, match="not left/right symmetric.*'LeftUpLeg' and 'RightUpLeg'.*0.200 m apart"):
         mirror_map(lopsided)
+    legs = _skeleton(["Hips", "LeftUpLeg", "RightUpLeg"], [-1, 0, 0], [(0, 0, 0), (0, 0.1, -0.4), (0, -0.1, -0.4)])
+    legs.dofs[1] = legs.dofs[2] = "hinge"
+    legs.hinge_axes[1] = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    legs.hinge_axes[2] = torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64)  # x mirrored in y is x: either sign
+    assert mirror_map(legs) == ([0, 2, 1], 1)
+    legs.hinge_axes[2] = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    with pytest.raises(SupertrackError, match="hinge 'LeftUpLeg' turns about"):
+        mirror_map(legs)
+    legs.dofs[2] = "ball"
+    with pytest.raises(SupertrackError, match="'LeftUpLeg' is a hinge joint and its pair 'RightUpLeg' a ball joint"):
+        mirror_map(legs)
     # Bones 1 cm apart in length (as a real subject's are) still mirror.
     assert mirror_map(_skeleton(["Hips", "LeftUpLeg", "RightUpLeg"], [-1, 0, 0],
                                 [(0, 0, 0), (0.1, 0, -0.42), (-0.1, 0, -0.43)])) == ([0, 2, 1], 0)
@@ -127,7 +141,7 @@ def test_mirroring_twice_gives_the_clip_back():
 
 
 def test_mirror_in_a_data_spec(tmp_path: Path):
-    """``#mirror`` is a flag (a value is refused); the loaded clips are named ``[mirror]``, tagged ``mirror``, and
+    """``#mirror`` is a flag (a value is refused); the loaded clips are named ``[mirror]``, tagged ``mirrored``, and
     beside the plain spec make a database of both sides. The DeepMimic humanoid's hinge knees and elbows mirror."""
     assert split_spec("lafan1#mirror#exclude=ground") == ("lafan1", SpecOptions(frozenset({"ground"}), mirror=True))
     with pytest.raises(SupertrackError, match="#mirror takes no value"):
@@ -137,7 +151,7 @@ def test_mirror_in_a_data_spec(tmp_path: Path):
     motion = write_synthetic_deepmimic(tmp_path / "dm")
     db = load_database([str(motion), f"{motion}#mirror"], progress=quiet)
     plain, mirrored = db.clips
-    assert mirrored.name == "synthetic[mirror]" and "mirror" in db.tags[1] and "mirror" not in db.tags[0]
+    assert mirrored.name == "synthetic[mirror]" and "mirrored" in db.tags[1] and "mirrored" not in db.tags[0]
     assert db.weights[0] == pytest.approx(db.weights[1])
     _check_mirrored_fk(plain, mirrored, rest_axis=1)
     skel = plain.skeleton
@@ -157,3 +171,21 @@ def test_a_lafan1_take_mirrors():
     pos_m, _ = forward_kinematics(skel, mirrored.root_pos, mirrored.rot_l)
     left, right = skel.index("LeftFoot"), skel.index("RightFoot")
     assert torch.allclose(pos_m[:, left, 2], pos[:, right, 2], atol=1e-4)
+
+
+@pytest.mark.skipif(not CMU_131.exists(), reason="needs the shared motion data")
+def test_a_cmu_take_mirrors():
+    """The CMU skeleton (LHipJoint / RHipJoint, LThumb / RThumb) pairs every side joint, is symmetric at rest to
+    within its bones' allowance, and a cut and mirrored take is named for both."""
+    clip = load_database(f"{CMU_131}#seconds=0-2", progress=quiet).clips[0]
+    mirrored = load_database(f"{CMU_131}#seconds=0-2#mirror", progress=quiet).clips[0]
+    assert mirrored.name == "131_01[0-2s][mirror]"
+    skel = clip.skeleton
+    sigma = mirror_pairs(skel)
+    unpaired = [n for j, n in enumerate(skel.names) if sigma[j] == j]
+    assert all("Left" not in n and "Right" not in n and not n.startswith(("L", "R")) for n in unpaired), unpaired
+    pos, _ = forward_kinematics(skel, clip.root_pos, clip.rot_l)
+    pos_m, _ = forward_kinematics(skel, mirrored.root_pos, mirrored.rot_l)
+    # A real subject's bones differ side to side by up to a couple of centimetres: the mirrored joints land
+    # within that of the reflected ones.
+    assert float((pos_m - pos[:, sigma] @ _flip(WORLD_AXIS).T).norm(dim=-1).max()) < 0.1

@@ -51,7 +51,8 @@ def test_bad_weights_name_what_is_wrong(spec: str, message: str):
 @pytest.mark.parametrize(("spec", "message"), [
     ("a.bvh#frames=1-2", "not an option; known: #exclude=..., #seconds=..., #weight=..., #tag=..."),
     ("a.bvh#tag=,", "#tag= names no tag"),
-    ("a.bvh#exclude", "not an option"),
+    ("a.bvh#exclude", "#exclude takes a value"),
+    ("a.bvh#mirror#mirror", "#mirror is given twice"),
     ("a.bvh#exclude=", "names no tag"),
     ("a.bvh#seconds=3", "START-END in seconds"),
     ("a.bvh#seconds=a-b", "START-END in seconds"),
