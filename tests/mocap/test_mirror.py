@@ -189,3 +189,19 @@ def test_a_cmu_take_mirrors():
     # A real subject's bones differ side to side by up to a couple of centimetres: the mirrored joints land
     # within that of the reflected ones.
     assert float((pos_m - pos[:, sigma] @ _flip(WORLD_AXIS).T).norm(dim=-1).max()) < 0.1
+
+
+DM_LONG = SHARED_DATA / "deepmimic" / "long"
+
+
+@pytest.mark.skipif(not DM_LONG.exists(), reason="needs the shared motion data")
+def test_deepmimic_long_walk_mirrors_onto_deepmimics_own_mirror():
+    """DeepMimic ships long_walk1 and its own long_walk1_mirror: ``#mirror`` of the first is the second, every
+    joint's rotation (the root's too) and the root's path, to float rounding. An independent check of the swap, the
+    reflection and the plane."""
+    mine = load_database(f"{DM_LONG / 'humanoid3d_long_walk1.txt'}#mirror", progress=quiet).clips[0]
+    theirs = load_database(str(DM_LONG / "humanoid3d_long_walk1_mirror.txt"), progress=quiet).clips[0]
+    assert mine.num_frames == theirs.num_frames
+    same_turn = (mine.rot_l * theirs.rot_l).sum(-1).abs()  # [F, J]: 1 where the rotations are equal
+    assert float((1.0 - same_turn).abs().max()) < 1e-9
+    assert torch.allclose(mine.root_pos, theirs.root_pos, atol=1e-9)
