@@ -87,20 +87,18 @@ def mirror_map(skeleton: Skeleton, tolerance: float = 0.02) -> tuple[list[int], 
     offsets = skeleton.offsets.double()  # [J, 3]
     worst = []
     for axis in range(3):
-        flip = torch.ones(3, dtype=torch.float64)
+        flip = torch.ones(3, dtype=torch.float64)  # [3] the reflection of this axis
         flip[axis] = -1.0
         apart = (offsets[sigma] * flip - offsets).norm(dim=-1)  # [J] m
         miss = apart - 0.1 * offsets.norm(dim=-1)  # [J] past the bone's allowance
-        worst.append((float(miss.max()), int(miss.argmax()), axis, apart))
-    miss, joint, axis, apart = min(worst, key=lambda w: w[0])
+        worst.append((float(miss.max()), int(miss.argmax()), axis, apart, flip))
+    miss, joint, axis, apart, flip = min(worst, key=lambda w: w[0])
     if miss > tolerance:
         name, other = skeleton.names[joint], skeleton.names[sigma[joint]]
         raise SupertrackError(f"#mirror: the skeleton is not left/right symmetric at rest: joint {name!r} and "
                               f"{other!r} have offsets {skeleton.offsets[joint].tolist()} and "
                               f"{skeleton.offsets[sigma[joint]].tolist()}, {float(apart[joint]):.3f} m apart "
                               "after the best reflection")
-    flip = torch.ones(3, dtype=torch.float64)
-    flip[axis] = -1.0
     for j, dof in enumerate(skeleton.dofs):
         if dof != skeleton.dofs[sigma[j]]:
             raise SupertrackError(f"#mirror: {skeleton.names[j]!r} is a {dof} joint and its pair "
