@@ -988,8 +988,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a SuperTrack world model and policy")
     tr.add_argument("--data", nargs="+", default=None, metavar="SPEC",
                     help=f"data specs: files, folders, globs, deepmimic:NAMES, each with #exclude=TAGS / "
-                         f"#seconds=A-B / #weight=W / #tag=TAGS / #mirror (default {DEFAULT_DATA}; not with "
-                         "--resume)")
+                         f"#seconds=A-B / #weight=W / #tag=TAGS / #root-above=H / #mirror (default {DEFAULT_DATA}; "
+                         "not with --resume)")
     tr.add_argument("--preset", default=None, choices=["cpu", "paper"],
                     help="network and batch sizes (default cpu; not with --resume)")
     tr.add_argument("--minutes", type=float, default=None, help="wall-clock budget of this call")

@@ -157,15 +157,41 @@ def cut_clip(clip: Clip, start_s: float, end_s: float | None) -> Clip:
     if last - first < 1:
         raise SupertrackError(f"{clip.source or clip.name}: seconds {start_s:g}-{'' if end_s is None else f'{end_s:g}'}"
                               f" hold fewer than two frames (the clip lasts {clip.duration:.2f} s)")
-    label = f"{first / clip.fps:g}-{last / clip.fps:g}s"  # the span kept (an end past the clip's is its end)
+    return _frames(clip, first, last)
+
+
+def _frames(clip: Clip, first: int, last: int) -> Clip:
+    """Frames ``first`` to ``last`` (both kept) of ``clip``, one-shot, named ``name[A-Bs]`` after them."""
+    label = f"{round(first / clip.fps, 2):g}-{round(last / clip.fps, 2):g}s"  # to the hundredth
     return dataclasses.replace(clip, name=f"{clip.name}[{label}]", root_pos=clip.root_pos[first:last + 1],
                                rot_l=clip.rot_l[first:last + 1], cyclic=False)
 
 
+UPRIGHT_MARGIN_S = 0.5  # dropped at each end of a stretch that borders a low part: the way down and up
+UPRIGHT_MIN_S = 2.0  # shorter stretches are dropped
+
+
+def upright_stretches(clip: Clip, root_above_m: float, margin_s: float = UPRIGHT_MARGIN_S,
+                      min_s: float = UPRIGHT_MIN_S) -> list[Clip]:
+    """The stretches of ``clip`` in which its root stays at least ``root_above_m`` above the ground
+    (z = 0), each ``margin_s`` shorter at an end that borders a lower frame, those of ``min_s`` or more,
+    in order, each cut as :func:`cut_clip` names it; ``[clip]`` itself if no frame is lower."""
+    low = clip.root_pos[:, 2] < root_above_m  # [F]
+    if not bool(low.any()):
+        return [clip]
+    m = int(round(margin_s * clip.fps))
+    near = torch.nn.functional.max_pool1d(low.float()[None, None], 2 * m + 1, stride=1, padding=m)[0, 0] > 0  # [F]
+    keep = (~near).int()
+    edges = torch.diff(torch.cat([keep.new_zeros(1), keep, keep.new_zeros(1)]))
+    starts, ends = torch.nonzero(edges == 1).flatten(), torch.nonzero(edges == -1).flatten()  # [first, end)
+    need = int(round(min_s * clip.fps))
+    return [_frames(clip, int(a), int(b) - 1) for a, b in zip(starts, ends, strict=True) if b - a >= need]
+
+
 def load_database(spec: str | list[str], units: str | None = None, progress: Progress = print) -> Database:
     """Resolve a data spec (see :func:`supertrack.mocap.sources.resolve`, and
-    :mod:`supertrack.mocap.spec` for ``#exclude=``, ``#seconds=``, ``#mirror`` and the weights) and load every
-    clip. A clip's sampling weight is its duration times its spec's weight."""
+    :mod:`supertrack.mocap.spec` for ``#exclude=``, ``#seconds=``, ``#root-above=``, ``#mirror`` and the
+    weights) and load every clip. A clip's sampling weight is its duration times its spec's weight."""
     specs = [spec] if isinstance(spec, str) else list(spec)
     parsed = [item for s in specs for item in split_weighted(str(s))]
     parts = resolve_each([base for base, _ in parsed], progress)
@@ -189,19 +215,38 @@ def load_database(spec: str | list[str], units: str | None = None, progress: Pro
                 continue
             if opts.cut:
                 clip = cut_clip(clip, opts.start_s, opts.end_s)
-            if opts.mirror:
-                clip, words = mirror_clip(clip), words | {MIRROR_TAG}
-            if (path, clip.name) in seen:
-                continue
-            seen.add((path, clip.name))
-            clips.append(clip)
-            tags.append(words)
-            weights.append(max(clip.duration, 1.0 / FPS) * opts.weight)
+            pieces = [clip]
+            if opts.root_above_m is not None:
+                pieces = upright_stretches(clip, opts.root_above_m)
+                if not (len(pieces) == 1 and pieces[0] is clip):
+                    progress(_stretches_line(clip, pieces, opts.root_above_m))
+                if not pieces:
+                    excluded.append(clip.name)
+            for piece in pieces:
+                piece_words = words
+                if opts.mirror:
+                    piece, piece_words = mirror_clip(piece), words | {MIRROR_TAG}
+                if (path, piece.name) in seen:
+                    continue
+                seen.add((path, piece.name))
+                clips.append(piece)
+                tags.append(piece_words)
+                weights.append(max(piece.duration, 1.0 / FPS) * opts.weight)
+    if not clips and any(opts.root_above_m is not None for _, opts in parsed):
+        raise SupertrackError(f"#root-above= leaves no stretch of {UPRIGHT_MIN_S:g} s or more of {', '.join(specs)} "
+                              f"(left out: {', '.join(excluded)})")
     if not clips:
         known = sorted(set().union(*(clip_tags(c, source.kind) for c in loaded.values())))
         raise SupertrackError(f"#exclude= leaves no clip of {', '.join(specs)} (left out: {', '.join(excluded)}); "
                               f"the clips' tags: {known}")
     return Database(clips, weights, tags, source.kind, source.character)
+
+
+def _stretches_line(clip: Clip, pieces: list[Clip], root_above_m: float) -> str:
+    """What loading says of a clip that ``#root-above=`` cut into ``pieces``."""
+    kept = sum(p.duration for p in pieces)
+    return (f"{clip.name}: {len(pieces)} stretch{'es' if len(pieces) != 1 else ''} with the root above "
+            f"{root_above_m:g} m kept, {kept:.1f} of {clip.duration:.1f} s")
 
 
 def clip_summary(clip: Clip) -> dict:

@@ -9,6 +9,12 @@
   of motion as from the others (the default draws every second of every clip alike); after
   ``deepmimic:``, ``NAME*W`` weighs one clip of the list, e.g. ``deepmimic:walk*10,run,jump``
   (a clip named twice keeps its first weight);
+- ``#root-above=H``: keep only the stretches of each clip in which its root joint (the hips) stays at
+  least ``H`` metres above the ground, less half a second at each end that borders a lower part (the
+  way down and back up), and at least two seconds long (see
+  :func:`supertrack.mocap.database.upright_stretches`): the parts a flat-ground character can follow,
+  without lying on the floor or crawling, e.g. ``../shared/data/lafan1#root-above=0.5``; each stretch is
+  a clip named ``name[A-Bs]`` with the take's tags, and a clip that never goes below ``H`` stays whole;
 - ``#mirror``: each clip with left and right swapped, reflected across the world's x-z plane (see
   :mod:`supertrack.mocap.mirror`), named ``name[mirror]`` and tagged ``mirrored``: motion of the same
   skeleton that a policy trained on the plain clips never saw, e.g. ``../shared/data/lafan1#mirror``;
@@ -28,7 +34,7 @@ from dataclasses import dataclass
 
 from supertrack.errors import SupertrackError
 
-KEYS = ("exclude", "seconds", "weight", "tag", "mirror")
+KEYS = ("exclude", "seconds", "weight", "tag", "mirror", "root-above")
 _FLAGS = ("mirror",)  # options without a value
 _SCHEME = "deepmimic:"
 _WEIGHTED = re.compile(r"^(?P<name>[^*]+)\*(?P<weight>[^*]+)$")  # NAME*W in a deepmimic: list
@@ -45,6 +51,7 @@ class SpecOptions:
     weight: float = 1.0  # of the starts drawn per second of these clips, against the others'
     tags: frozenset[str] = frozenset()
     mirror: bool = False  # left and right swapped, see supertrack.mocap.mirror
+    root_above_m: float | None = None  # keep only the stretches with the root this high (None: all)
 
     @property
     def cut(self) -> bool:
@@ -60,6 +67,7 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
     span: tuple[float, float | None] = (0.0, None)
     weight = 1.0
     mirror = False
+    root_above = None
     seen = set()
     for part in parts:
         key, eq, value = part.partition("=")
@@ -83,9 +91,11 @@ def split_spec(spec: str) -> tuple[str, SpecOptions]:
             mirror = True
         elif key == "weight":
             weight = _weight(spec, f"#weight={value}", value)
+        elif key == "root-above":
+            root_above = _metres(spec, f"#root-above={value}", value)
         else:
             span = _seconds(spec, value)
-    return base.strip(), SpecOptions(frozenset(exclude), *span, weight, frozenset(tags), mirror)
+    return base.strip(), SpecOptions(frozenset(exclude), *span, weight, frozenset(tags), mirror, root_above)
 
 
 def split_weighted(spec: str) -> list[tuple[str, SpecOptions]]:
@@ -107,13 +117,22 @@ def split_weighted(spec: str) -> list[tuple[str, SpecOptions]]:
 
 
 def _weight(spec: str, part: str, value: str) -> float:
+    return _positive(spec, part, value, "a weight")
+
+
+def _metres(spec: str, part: str, value: str) -> float:
+    return _positive(spec, part, value, "a height in metres")
+
+
+def _positive(spec: str, part: str, value: str, what: str) -> float:
+    """``value`` as a finite number above 0; SupertrackError saying it needs ``what`` otherwise."""
     try:
-        w = float(value)
+        x = float(value)
     except ValueError:
-        w = float("nan")
-    if not (math.isfinite(w) and w > 0):
-        raise SupertrackError(f"data spec '{spec}': '{part}' needs a weight above 0, not '{value}'")
-    return w
+        x = float("nan")
+    if not (math.isfinite(x) and x > 0):
+        raise SupertrackError(f"data spec '{spec}': '{part}' needs {what} above 0, not '{value}'")
+    return x
 
 
 def _seconds(spec: str, value: str) -> tuple[float, float | None]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 from pathlib import Path
@@ -13,7 +14,7 @@ from conftest import SHARED_DATA, chain_bvh_text, write_synthetic_deepmimic
 from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_angle, quat_from_axis_angle
 from supertrack.mocap.bvh import read_bvh
-from supertrack.mocap.database import Database, clip_summary, load_database
+from supertrack.mocap.database import Database, clip_summary, load_database, upright_stretches
 from supertrack.mocap.skeleton import forward_kinematics
 
 D = torch.float64
@@ -164,6 +165,53 @@ def test_seconds_keep_a_span_of_each_clip(tmp_path: Path):
     assert past_end.name == "a[0.5-1s]" and past_end.num_frames == 31  # named after the span kept
     with pytest.raises(SupertrackError, match="fewer than two frames"):
         load_database(f"{path}#seconds=2-3", progress=quiet)
+
+
+def with_root_heights(clip, heights: list[tuple[int, float]]):
+    """``clip`` with its root at each ``(frames, height)`` in turn, as many frames of each as said."""
+    z = torch.cat([torch.full((n,), h, dtype=clip.root_pos.dtype) for n, h in heights])
+    root = clip.root_pos[:1].repeat(z.numel(), 1)
+    root[:, 2] = z
+    return dataclasses.replace(clip, root_pos=root, rot_l=clip.rot_l[:1].repeat(z.numel(), 1, 1))
+
+
+def test_upright_stretches_leave_out_the_low_parts_and_the_way_down(tmp_path: Path):
+    """A worked case at 60 Hz: 10 s at 0.9 m but for 1 s at 0.1 m (frames 240-299). With a 0.5-m bar
+    and 0.5 s of margin, frames 210-329 go; frames 0-209 (3.5 s) and 330-599 (4.5 s) stay, each a
+    one-shot clip named after its span, the first only when stretches of 3.5 s are long enough."""
+    base = load_database(str(tiny_bvh(tmp_path / "x.bvh")), progress=quiet).clips[0]
+    clip = with_root_heights(base, [(240, 0.9), (60, 0.1), (300, 0.9)])
+    got = upright_stretches(clip, 0.5, margin_s=0.5, min_s=3.5)
+    assert [c.name for c in got] == ["x[0-3.48s]", "x[5.5-9.98s]"]
+    assert [c.num_frames for c in got] == [210, 270] and not any(c.cyclic for c in got)
+    assert torch.equal(got[1].root_pos, clip.root_pos[330:600]) and torch.equal(got[1].rot_l, clip.rot_l[330:600])
+    assert [c.name for c in upright_stretches(clip, 0.5, margin_s=0.5, min_s=4.0)] == ["x[5.5-9.98s]"]
+    assert upright_stretches(clip, 0.05) == [clip]  # never below the bar: the clip itself, whole
+    assert upright_stretches(clip, 0.95) == []  # always below it: nothing
+    # The first frame low: the margin reaches past the clip's start, and what follows starts after it.
+    early = with_root_heights(base, [(10, 0.1), (290, 0.9)])
+    assert [c.name for c in upright_stretches(early, 0.5)] == ["x[0.67-4.98s]"]
+
+
+def test_root_above_in_a_spec_splits_the_takes_it_names(tmp_path: Path):
+    """``#root-above=H`` splits each clip into its stretches above ``H``, each tagged as its take (so
+    ``#exclude=`` and the per-take figures still find it) and weighed by its own duration; a take that
+    never goes low stays whole; nothing left is an error that says why."""
+    rows = [[0, 90 if not 60 <= k < 90 else 10, 0, 0, 0, 0, 0, 0, 0] for k in range(300)]  # 10 s at 30 Hz
+    (tmp_path / "takes").mkdir()
+    (tmp_path / "takes" / "lie1_subject1.bvh").write_text(chain_bvh_text(rows, f"{1 / 30:.15f}"))
+    tiny_bvh(tmp_path / "takes" / "walk1_subject1.bvh", frames=300)
+    lines = []
+    db = load_database(f"{tmp_path / 'takes'}#root-above=0.5", progress=lines.append)
+    # At 60 Hz the root is low in frames 120-178; with the margin, frames 90-208 go. Frames 0-89 (1.5 s)
+    # are under the 2 s a stretch needs; frames 209-598 stay.
+    assert [c.name for c in db.clips] == ["lie1_subject1[3.48-9.97s]", "walk1_subject1"]
+    assert db.clips[0].num_frames == 390
+    assert "lie1" in db.tags[0] and "lie1_subject1" in db.tags[0]
+    assert db.weights[0] == pytest.approx(db.clips[0].duration)
+    assert any("lie1_subject1: 1 stretch with the root above 0.5 m kept" in line for line in lines)
+    with pytest.raises(SupertrackError, match="#root-above= leaves no stretch"):
+        load_database(f"{tmp_path / 'takes' / 'lie1_subject1.bvh'}#root-above=1.5", progress=quiet)
 
 
 def test_weights_scale_each_specs_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):

@@ -20,6 +20,7 @@ def test_exclude_and_seconds_in_either_order():
     assert split_spec("a.bvh#exclude=X#seconds=-12.5")[1] == SpecOptions(frozenset({"x"}), 0.0, 12.5)
     assert split_spec("a.bvh#seconds=1.5-3")[1] == SpecOptions(frozenset(), 1.5, 3.0)
     assert split_spec("lafan1#weight=2.5#exclude=ground")[1] == SpecOptions(frozenset({"ground"}), weight=2.5)
+    assert split_spec("lafan1#root-above=0.5#mirror")[1] == SpecOptions(mirror=True, root_above_m=0.5)
     assert split_spec("lafan1#tag=Loco, dance#exclude=x")[1] == SpecOptions(frozenset({"x"}),
                                                                            tags=frozenset({"loco", "dance"}))
 
@@ -58,6 +59,9 @@ def test_bad_weights_name_what_is_wrong(spec: str, message: str):
     ("a.bvh#seconds=a-b", "START-END in seconds"),
     ("a.bvh#seconds=3-1", "empty or negative"),
     ("a.bvh#exclude=x#exclude=y", "given twice"),
+    ("a.bvh#root-above", "#root-above takes a value"),
+    ("a.bvh#root-above=-0.5", "'#root-above=-0.5' needs a height in metres above 0"),
+    ("a.bvh#root-above=half", "needs a height in metres above 0, not 'half'"),
 ])
 def test_bad_options_name_what_is_wrong(spec: str, message: str):
     with pytest.raises(SupertrackError, match=message.replace(".", r"\.").replace("+", r"\+")):
