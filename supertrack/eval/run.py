@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +17,8 @@ from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
 from supertrack.learn.config import TrainConfig, from_dict
 from supertrack.learn.trainer import Models, build_models, empty_stats
-from supertrack.mocap.database import load_database
+from supertrack.mocap.database import Database, load_database
+from supertrack.mocap.skeleton import reorder_joints
 from supertrack.sim.step import GymConfig, with_world
 from supertrack.sim.terrain import Ground
 
@@ -72,7 +74,7 @@ def open_run(path: str | Path, data: str | list[str] | None = None, weights: str
     db, note = train_db, None
     specs = [data] if isinstance(data, str) else data
     if specs is not None and list(specs) != list(cfg.data):
-        db = load_database(specs)
+        db = _in_order_of(train_db, load_database(specs))
         note = _other_data_note(path, cfg.data, specs, train_db, db)
     reference = build_reference(db.clips, character, db.weights)
     state = checkpoint.load(ckpt)
@@ -110,6 +112,19 @@ def checkpoint_file(path: Path, weights: str) -> Path:
         raise SupertrackError(f"--checkpoint {weights}: no such file (snapshots of {path}: {kept or 'none'}"
                               + (", or best" if (path / checkpoint.BEST).exists() else "") + ")")
     return ckpt
+
+
+def _in_order_of(train_db: Database, db: Database) -> Database:
+    """``db`` with its clips' joints in the training data's order, where they are the same joints in
+    another order (a BVH written from DeepMimic data, given with DeepMimic's own files); else ``db``."""
+    a, b = train_db.skeleton, db.skeleton
+    if a.names == b.names or sorted(a.names) != sorted(b.names):
+        return db
+    try:
+        clips = [reorder_joints(c, a.names) for c in db.clips]
+    except ValueError:
+        return db  # not a tree in that order: _other_data_note says the skeletons differ
+    return dataclasses.replace(db, clips=clips)
 
 
 def _other_data_note(path: Path, trained: list[str], specs: list[str], train_db, db) -> str:

@@ -155,6 +155,22 @@ def forward_kinematics(skeleton: Skeleton, root_pos: Tensor, rot_l: Tensor) -> t
     return torch.stack(pos_w, dim=-2), torch.stack(rot_w, dim=-2)
 
 
+def reorder_joints(clip: Clip, names: list[str]) -> Clip:
+    """``clip`` with its joints in the order ``names`` (the same joints, by name): its skeleton's
+    fields and every frame's rotations permuted alike, the tree unchanged. BVH writes joints depth
+    first, so a DeepMimic clip written to BVH and read back holds them in another order than
+    DeepMimic's own files. ValueError if ``names`` are other joints, or put a child before its parent."""
+    sk = clip.skeleton
+    if sorted(names) != sorted(sk.names):
+        raise ValueError(f"joints {sorted(set(names) ^ set(sk.names))} are in one skeleton and not the other")
+    old = [sk.index(n) for n in names]  # [J] new index -> old index
+    new_of = {o: j for j, o in enumerate(old)}
+    parents = [-1 if sk.parents[o] < 0 else new_of[sk.parents[o]] for o in old]
+    skel = Skeleton(list(names), parents, sk.offsets[old], [sk.dofs[o] for o in old], sk.hinge_axes[old],
+                    {new_of[o]: v for o, v in sk.end_sites.items()})
+    return replace(clip, skeleton=skel, rot_l=clip.rot_l[:, old])
+
+
 def resample(clip: Clip, fps: float = 60.0) -> Clip:
     """Resample to ``fps``: linear interpolation of the root, slerp of every rotation.
 

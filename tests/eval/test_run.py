@@ -7,12 +7,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY_TRAIN, synthetic_clip
+from conftest import TINY_TRAIN, synthetic_clip, write_synthetic_deepmimic
 
 from supertrack.cli import main
 from supertrack.eval.run import open_run
 from supertrack.learn import checkpoint
 from supertrack.mocap.bvh import write_bvh
+from supertrack.mocap.database import load_database
 
 
 def test_a_run_with_a_weight_average_is_evaluated_with_it_or_with_the_trained_weights(
@@ -58,3 +59,28 @@ def test_the_plots_of_another_checkpoint_or_the_raw_weights_keep_the_runs_own(
     assert [p.name for p in pngs] == ["survival.png", "survival_mine.png", "survival_raw.png"]
     assert all(p.parent == run and p.stat().st_size > 0 for p in pngs)
     assert (run / "survival.png").read_bytes() == first
+
+
+def test_a_run_trained_on_a_bvh_of_deepmimic_data_evaluates_on_deepmimic_files(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch):
+    """BVH lists joints depth first, so a DeepMimic clip written as BVH (what `control record` makes) holds
+    DeepMimic's joints in another order; `eval --data` on DeepMimic's own files puts their joints in the
+    run's order instead of refusing them, and tracks the same motion as the BVH did."""
+    motion = write_synthetic_deepmimic(tmp_path / "dm")
+    monkeypatch.setenv("SUPERTRACK_DATA_DIR", str(tmp_path / "dm"))
+    dm = load_database(str(motion), progress=lambda m: None)
+    take = write_bvh(dm.clips[0], tmp_path / "take.bvh")
+    bvh_names = load_database(str(take), progress=lambda m: None).skeleton.names
+    assert bvh_names != dm.skeleton.names and sorted(bvh_names) == sorted(dm.skeleton.names)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(take), "--iterations", "2", "--out", str(run),
+                 *[a for s in TINY_TRAIN for a in ("--set", s)]]) == 0
+    own, other = open_run(run), open_run(run, str(motion))
+    assert other.data_note is not None and "same skeleton" in other.data_note
+    a, b = other.reference.state.pos, own.reference.state.pos  # [F, B, 3]; a cyclic clip drops its last frame
+    n = min(a.shape[0], b.shape[0])
+    assert n >= 80 and torch.allclose(a[:n], b[:n], atol=1e-3)  # the same motion
+    capsys.readouterr()
+    assert main(["eval", str(run), "--data", str(motion), "--episodes", "2", "--max-seconds", "1", "--no-plots",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 2

@@ -18,7 +18,15 @@ from supertrack.math.quat import (
     quat_rotate,
     quat_slerp,
 )
-from supertrack.mocap.skeleton import Clip, Skeleton, forward_kinematics, make_seamless, resample, y_up_to_z_up
+from supertrack.mocap.skeleton import (
+    Clip,
+    Skeleton,
+    forward_kinematics,
+    make_seamless,
+    reorder_joints,
+    resample,
+    y_up_to_z_up,
+)
 
 D = torch.float64
 H = math.sqrt(0.5)
@@ -192,3 +200,29 @@ def test_clip_frames_and_duration():
     """num_frames counts frames and duration is (frames - 1) / fps."""
     clip = synthetic_clip(frames=121, fps=60.0)
     assert clip.num_frames == 121 and math.isclose(clip.duration, 2.0)
+
+
+def test_reordered_joints_are_the_same_motion():
+    """The synthetic clip with its legs listed after its arms: each joint's name, parent (by name), offset,
+    kind, end site and rotations move with it, so forward kinematics gives every joint where it was; an
+    order with a child before its parent, or other joints, is refused."""
+    clip = synthetic_clip(30)
+    sk = clip.skeleton
+    arms = [n for n in sk.names if n.startswith(("l_s", "l_e", "l_w", "r_s", "r_e", "r_w"))]
+    order = [n for n in sk.names if n not in arms][:5] + arms + [n for n in sk.names if n not in arms][5:]
+    got = reorder_joints(clip, order)
+    assert got.skeleton.names == order
+    for j, name in enumerate(order):
+        o = sk.index(name)
+        parent = got.skeleton.parents[j]
+        assert (parent < 0 and sk.parents[o] < 0) or got.skeleton.names[parent] == sk.names[sk.parents[o]]
+        assert torch.equal(got.skeleton.offsets[j], sk.offsets[o]) and got.skeleton.dofs[j] == sk.dofs[o]
+        assert torch.equal(got.rot_l[:, j], clip.rot_l[:, o])
+    assert {got.skeleton.names[j] for j in got.skeleton.end_sites} == {sk.names[j] for j in sk.end_sites}
+    a, _ = forward_kinematics(sk, clip.root_pos, clip.rot_l)
+    b, _ = forward_kinematics(got.skeleton, got.root_pos, got.rot_l)
+    assert torch.equal(b, a[:, [sk.index(n) for n in order]])
+    with pytest.raises(ValueError, match="topologically"):
+        reorder_joints(clip, [sk.names[0], "l_knee", *[n for n in sk.names[1:] if n != "l_knee"]])
+    with pytest.raises(ValueError, match="'tail'"):
+        reorder_joints(clip, [*sk.names[:-1], "tail"])
