@@ -146,7 +146,8 @@ def test_mirror_in_a_data_spec(tmp_path: Path):
     assert split_spec("lafan1#mirror#exclude=ground") == ("lafan1", SpecOptions(frozenset({"ground"}), mirror=True))
     with pytest.raises(SupertrackError, match="#mirror takes no value"):
         split_spec("lafan1#mirror=yes")
-    with pytest.raises(SupertrackError, match="'#mirrored' is not an option; known: .*#tag=..., #mirror$"):
+    known = "known: .*#tag=..., #mirror, #root-above=...$"
+    with pytest.raises(SupertrackError, match=f"'#mirrored' is not an option; {known}"):
         split_spec("lafan1#mirrored")
     motion = write_synthetic_deepmimic(tmp_path / "dm")
     db = load_database([str(motion), f"{motion}#mirror"], progress=quiet)
