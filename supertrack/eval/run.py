@@ -117,13 +117,13 @@ def checkpoint_file(path: Path, weights: str) -> Path:
 def _in_order_of(train_db: Database, db: Database) -> Database:
     """``db`` with its clips' joints in the training data's order, where they are the same joints in
     another order (a BVH written from DeepMimic data, given with DeepMimic's own files); else ``db``."""
-    a, b = train_db.skeleton, db.skeleton
-    if a.names == b.names or sorted(a.names) != sorted(b.names):
+    names = train_db.skeleton.names
+    if db.skeleton.names == names:
         return db
     try:
-        clips = [reorder_joints(c, a.names) for c in db.clips]
+        clips = [reorder_joints(c, names) for c in db.clips]
     except ValueError:
-        return db  # not a tree in that order: _other_data_note says the skeletons differ
+        return db  # other joints, or not a tree in that order: _other_data_note says the skeletons differ
     return dataclasses.replace(db, clips=clips)
 
 
