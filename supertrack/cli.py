@@ -43,6 +43,10 @@ def _print_eval(result: dict, as_json: bool) -> None:
           + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
           + f"; position error {result['pos_err_w_m']:.3f} m world, {result['pos_err_l_m']:.3f} m local; "
           f"joint rotation error {result['rot_err_rad']:.3f} rad")
+    if "falls" in result:
+        from supertrack.eval.evaluate import falls_line
+
+        print("where: " + falls_line(result["falls"], result["episodes"]))
     if as_json:
         _print_json(result)
 
@@ -236,7 +240,7 @@ def _world_tag(gym_cfg) -> str:
 
 # -- eval -----------------------------------------------------------------------------------
 def cmd_eval(args: argparse.Namespace) -> None:
-    from supertrack.eval.evaluate import EvalConfig, evaluate, evaluate_per_clip, per_clip_line
+    from supertrack.eval.evaluate import EvalConfig, evaluate, evaluate_per_clip, falls_line, per_clip_line
     from supertrack.eval.run import open_run
     from supertrack.sim.step import GymConfig, zero_policy
 
@@ -290,6 +294,9 @@ def cmd_eval(args: argparse.Namespace) -> None:
         for tag, row in result["per_tag"].items():
             print(f"tag {tag:<24} ({row['clips']} clips) {per_clip_line(row)}")
         print(f"overall (weighted by clip duration): {per_clip_line(result['overall'])}")
+        for row in result["per_clip"]:
+            if row["falls"]:
+                print(f"where, {row['clip']}: {falls_line(row['falls'], row['episodes'], top=3)}")
         if args.json:
             _print_json(result)
     else:

@@ -12,6 +12,9 @@ new random reference frame and the episode's clock runs on; cyclic clips loop.
 - ``pos_err_w_m``, ``pos_err_l_m``: mean distance between simulated and kinematic bodies, world and
   root-local, over every frame before a fall; ``rot_err_rad``: mean joint rotation error.
 Each figure comes with a 95% interval over episodes (normal approximation).
+- ``falls``: where in the motion each episode that ended did so, ``{"clip", "t_s"}`` (the clip and the
+  second of it the character was tracking), in clip order: :func:`fall_moments` groups them into
+  the moments of the data that fell the most episodes (what ``#seconds=`` could cut, say).
 
 :func:`evaluate_per_clip` runs the same evaluation on each clip alone and averages the figures over
 clips by their sampling weights (their durations, unless the data says otherwise).
@@ -60,6 +63,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     age = torch.zeros(n, dtype=torch.long)  # frames survived
     err_w, err_l, err_r, err_frames = (torch.zeros(n, dtype=torch.float64) for _ in range(4))
     curve = []
+    fell_clip, fell_t = [], []  # where each episode that ended was in its clip
     head = character.head
     with torch.no_grad():
         for f in range(frames):
@@ -71,6 +75,10 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
             age += alive.long()
             fallen = has_failed(sim, kin_next, head, age, gym_cfg)
             ok = alive & ~fallen
+            down = alive & fallen
+            if down.any():
+                fell_clip.append(shard.clip[down].clone())
+                fell_t.append(shard.t[down].clone())
             _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
             alive &= ~fallen
             curve.append(float(alive.float().mean()))
@@ -103,7 +111,47 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
         "mean_survival_s": round(float(age.float().mean()) / fps, 2),
         "survival_curve": [round(c, 4) for c in curve[:: max(1, int(fps) // 10)]],
         "survival_curve_dt_s": max(1, int(fps) // 10) / fps,
+        "falls": where_fell(reference, fell_clip, fell_t),
     }
+
+
+def where_fell(reference: Reference, clips: list[torch.Tensor], frames: list[torch.Tensor]) -> list[dict]:
+    """``{"clip": name, "t_s": second of the clip}`` for each ``(clip, frame)`` of the falls (``clips``,
+    ``frames``: chunks of ``[k]`` each), a cyclic clip's frame taken within its loop
+    (``Reference.frame_index``); sorted by clip order, then time."""
+    if not clips:
+        return []
+    clip = torch.cat(clips)
+    row, _ = reference.frame_index(clip, torch.cat(frames))
+    rows = sorted(zip(clip.tolist(), (row - reference.clip_start[clip]).tolist(), strict=True))
+    return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2)} for c, f in rows]
+
+
+def fall_moments(falls: list[dict], bin_s: float = 5.0) -> list[dict]:
+    """``falls`` (:func:`where_fell`'s) counted in ``bin_s``-second stretches of each clip: one row
+    ``{"clip", "from_s", "to_s", "falls"}`` per stretch with a fall, the most falls first (then by
+    clip and time, in the order the clips first appear in ``falls``)."""
+    if bin_s <= 0:
+        raise ValueError(f"bin_s={bin_s!r}: seconds, more than 0")
+    order = {name: i for i, name in reversed(list(enumerate(f["clip"] for f in falls)))}
+    counts: dict[tuple[str, int], int] = {}
+    for f in falls:
+        key = (f["clip"], int(math.floor(f["t_s"] / bin_s)))
+        counts[key] = counts.get(key, 0) + 1
+    rows = sorted(counts.items(), key=lambda kv: (-kv[1], order[kv[0][0]], kv[0][1]))
+    return [{"clip": c, "from_s": round(b * bin_s, 2), "to_s": round((b + 1) * bin_s, 2), "falls": n}
+            for (c, b), n in rows]
+
+
+def falls_line(falls: list[dict], episodes: int, top: int = 4, bin_s: float = 5.0) -> str:
+    """Where most of ``episodes`` ended, on one line: the ``top`` stretches of :func:`fall_moments`."""
+    if not falls:
+        return f"no episode of {episodes} ended"
+    rows = fall_moments(falls, bin_s)
+    parts = [f"{r['clip']} {r['from_s']:g}-{r['to_s']:g} s: {r['falls']}" for r in rows[:top]]
+    rest = sum(r["falls"] for r in rows[top:])
+    return (f"{len(falls)} of {episodes} episodes ended; most at " + ", ".join(parts)
+            + (f"; {rest} elsewhere" if rest else ""))
 
 
 PER_CLIP_MEANS = ("normalized_episode_length", "pos_err_w_m", "pos_err_l_m", "rot_err_rad", "mean_survival_s")

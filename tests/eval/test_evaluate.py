@@ -9,7 +9,7 @@ import torch
 
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
-from supertrack.eval.evaluate import EPISODE_FRAMES, EvalConfig, evaluate
+from supertrack.eval.evaluate import EPISODE_FRAMES, EvalConfig, evaluate, fall_moments, falls_line, where_fell
 from supertrack.learn.features import fit_stats
 from supertrack.learn.networks import NetConfig, Policy
 from supertrack.sim.step import GymConfig, zero_policy
@@ -63,6 +63,52 @@ def test_a_collapsing_policy_survives_nothing(character: Character, reference: R
     assert r["normalized_episode_length"] < 0.15
     assert r["mean_survival_s"] < 1.5
     assert r["survival_curve"][-1] == 0.0
+
+
+def test_falls_say_where_in_the_clip_each_episode_ended(character: Character, reference: Reference):
+    """A collapsing policy: every episode ends once falls count (48 frames), so there is one fall per episode,
+    named by its clip, at a second inside the clip (2 s long), in time order."""
+    r = run(character, reference, huge_offsets, seconds=6.0)
+    falls = r["falls"]
+    assert len(falls) == r["episodes"] == 4
+    assert all(f["clip"] == "synthetic" and 0.0 <= f["t_s"] < 120 / 60 for f in falls)
+    assert [f["t_s"] for f in falls] == sorted(f["t_s"] for f in falls)
+    assert all(set(f) == {"clip", "t_s"} for f in falls)
+
+
+def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(character: Character):
+    """Worked case: a once clip of 120 frames and a cyclic one of 90 (a loop of 89: its last frame, equal to its
+    first, is dropped); frame 30 of the first is 0.5 s, frame 200 of the cyclic one is frame 22 of its loop
+    (200 - 2 x 89), and a frame past a once clip's end is its last."""
+    from conftest import synthetic_clip
+
+    from supertrack.character.reference import build_reference
+
+    ref = build_reference([synthetic_clip(120), synthetic_clip(90, cyclic=True)], character)
+    ref.names = ["once", "loop"]
+    got = where_fell(ref, [torch.tensor([1, 0]), torch.tensor([0])], [torch.tensor([200, 30]), torch.tensor([500])])
+    assert got == [{"clip": "once", "t_s": 0.5}, {"clip": "once", "t_s": round(119 / 60, 2)},
+                   {"clip": "loop", "t_s": round(22 / 60, 2)}]
+    assert where_fell(ref, [], []) == []
+
+
+def test_fall_moments_count_the_falls_in_stretches_of_each_clip_most_first():
+    """Worked case, 5-s stretches: a at 1, 2 and 4 s (three in 0-5 s) and 12 s; b at 3 and 4.9 s and 5.0 s."""
+    falls = ([{"clip": "a", "t_s": t} for t in (1.0, 2.0, 4.0, 12.0)]
+             + [{"clip": "b", "t_s": t} for t in (3.0, 4.9, 5.0)])
+    assert fall_moments(falls) == [
+        {"clip": "a", "from_s": 0.0, "to_s": 5.0, "falls": 3},
+        {"clip": "b", "from_s": 0.0, "to_s": 5.0, "falls": 2},
+        {"clip": "a", "from_s": 10.0, "to_s": 15.0, "falls": 1},
+        {"clip": "b", "from_s": 5.0, "to_s": 10.0, "falls": 1},
+    ]
+    assert fall_moments(falls, bin_s=10.0)[0] == {"clip": "a", "from_s": 0.0, "to_s": 10.0, "falls": 3}
+    assert fall_moments([]) == []
+    with pytest.raises(ValueError, match="bin_s"):
+        fall_moments(falls, bin_s=0.0)
+    assert falls_line(falls, 10, top=2) == ("7 of 10 episodes ended; most at a 0-5 s: 3, b 0-5 s: 2; "
+                                            "2 elsewhere")
+    assert falls_line([], 10) == "no episode of 10 ended"
 
 
 def test_a_network_policy_can_be_evaluated(character: Character, reference: Reference):
