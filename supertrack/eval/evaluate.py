@@ -144,11 +144,13 @@ def fall_moments(falls: list[dict], bin_s: float = 5.0) -> list[dict]:
 
 
 def falls_line(falls: list[dict], episodes: int, top: int = 4, bin_s: float = 5.0) -> str:
-    """Where most of ``episodes`` ended, on one line: the ``top`` stretches of :func:`fall_moments`."""
+    """Where most of ``episodes`` ended, on one line: the ``top`` stretches of :func:`fall_moments`, each
+    named by its clip unless all the falls are in one clip."""
     if not falls:
         return f"no episode of {episodes} ended"
     rows = fall_moments(falls, bin_s)
-    parts = [f"{r['clip']} {r['from_s']:g}-{r['to_s']:g} s: {r['falls']}" for r in rows[:top]]
+    named = len({f["clip"] for f in falls}) > 1
+    parts = [(f"{r['clip']} " if named else "") + f"{r['from_s']:g}-{r['to_s']:g} s: {r['falls']}" for r in rows[:top]]
     rest = sum(r["falls"] for r in rows[top:])
     return (f"{len(falls)} of {episodes} episodes ended; most at " + ", ".join(parts)
             + (f"; {rest} elsewhere" if rest else ""))

@@ -221,8 +221,8 @@ def plot_per_clip(result: dict, path: str | Path, title: str) -> Path:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("evaluation (deterministic)")
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, ncol=len(series), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    ax.set_title(title, fontsize=9, pad=22)  # above the legend, which sits above the bars, not on them
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
