@@ -11,10 +11,10 @@ new random reference frame and the episode's clock runs on; cyclic clips loop.
   curve's measure on 512-frame episodes.
 - ``pos_err_w_m``, ``pos_err_l_m``: mean distance between simulated and kinematic bodies, world and
   root-local, over every frame before a fall; ``rot_err_rad``: mean joint rotation error.
-Each figure comes with a 95% interval over episodes (normal approximation).
 - ``falls``: where in the motion each episode that ended did so, ``{"clip", "t_s"}`` (the clip and the
   second of it the character was tracking), in clip order: :func:`fall_moments` groups them into
   the moments of the data that fell the most episodes (what ``#seconds=`` could cut, say).
+Each figure comes with a 95% interval over episodes (normal approximation).
 
 :func:`evaluate_per_clip` runs the same evaluation on each clip alone and averages the figures over
 clips by their sampling weights (their durations, unless the data says otherwise).
@@ -23,6 +23,7 @@ clips by their sampling weights (their durations, unless the data says otherwise
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 
 import torch
@@ -133,11 +134,8 @@ def fall_moments(falls: list[dict], bin_s: float = 5.0) -> list[dict]:
     clip and time, in the order the clips first appear in ``falls``)."""
     if bin_s <= 0:
         raise ValueError(f"bin_s={bin_s!r}: seconds, more than 0")
-    order = {name: i for i, name in reversed(list(enumerate(f["clip"] for f in falls)))}
-    counts: dict[tuple[str, int], int] = {}
-    for f in falls:
-        key = (f["clip"], int(math.floor(f["t_s"] / bin_s)))
-        counts[key] = counts.get(key, 0) + 1
+    order = {name: i for i, name in enumerate(dict.fromkeys(f["clip"] for f in falls))}
+    counts = Counter((f["clip"], math.floor(f["t_s"] / bin_s)) for f in falls)
     rows = sorted(counts.items(), key=lambda kv: (-kv[1], order[kv[0][0]], kv[0][1]))
     return [{"clip": c, "from_s": round(b * bin_s, 2), "to_s": round((b + 1) * bin_s, 2), "falls": n}
             for (c, b), n in rows]
