@@ -296,7 +296,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         print(f"overall (weighted by clip duration): {per_clip_line(result['overall'])}")
         for row in result["per_clip"]:
             if row["falls"]:
-                print(f"where, {row['clip']}: {falls_line(row['falls'], row['episodes'], top=3)}")
+                print(f"where, {row['clip']}: {falls_line(row['falls'], row['episodes'], top=3, named=False)}")
         if args.json:
             _print_json(result)
     else:

@@ -141,13 +141,12 @@ def fall_moments(falls: list[dict], bin_s: float = 5.0) -> list[dict]:
             for (c, b), n in rows]
 
 
-def falls_line(falls: list[dict], episodes: int, top: int = 4, bin_s: float = 5.0) -> str:
+def falls_line(falls: list[dict], episodes: int, top: int = 4, bin_s: float = 5.0, named: bool = True) -> str:
     """Where most of ``episodes`` ended, on one line: the ``top`` stretches of :func:`fall_moments`, each
-    named by its clip unless all the falls are in one clip."""
+    named by its clip unless ``named`` is False (the evaluation had one clip, which the caller names)."""
     if not falls:
         return f"no episode of {episodes} ended"
     rows = fall_moments(falls, bin_s)
-    named = len({f["clip"] for f in falls}) > 1
     parts = [(f"{r['clip']} " if named else "") + f"{r['from_s']:g}-{r['to_s']:g} s: {r['falls']}" for r in rows[:top]]
     rest = sum(r["falls"] for r in rows[top:])
     return (f"{len(falls)} of {episodes} episodes ended; most at " + ", ".join(parts)

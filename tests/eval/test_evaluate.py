@@ -109,7 +109,8 @@ def test_fall_moments_count_the_falls_in_stretches_of_each_clip_most_first():
     assert falls_line(falls, 10, top=2) == ("7 of 10 episodes ended; most at a 0-5 s: 3, b 0-5 s: 2; "
                                             "2 elsewhere")
     assert falls_line([], 10) == "no episode of 10 ended"
-    assert falls_line(falls[:4], 4) == "4 of 4 episodes ended; most at 0-5 s: 3, 10-15 s: 1"  # one clip: not named
+    assert falls_line(falls[:4], 4, named=False) == "4 of 4 episodes ended; most at 0-5 s: 3, 10-15 s: 1"
+    assert falls_line(falls[:4], 4).startswith("4 of 4 episodes ended; most at a 0-5 s: 3")  # of several clips
 
 
 def test_a_network_policy_can_be_evaluated(character: Character, reference: Reference):
