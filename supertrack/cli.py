@@ -354,8 +354,8 @@ def cmd_render(args: argparse.Namespace) -> None:
         if not args.out.lower().endswith(".png"):
             raise SupertrackError("--at picks a strip's moments: give a .png --out")
     if args.control:
-        if args.clip or at:
-            raise SupertrackError("--control renders the steered controller: no --clip or --at")
+        if args.clip or at or args.start or args.data:
+            raise SupertrackError("--control renders the steered controller: no --data, --clip, --start or --at")
         from supertrack.control.matcher import RandomPlayer
         from supertrack.viz.video import render_steered
 
@@ -368,10 +368,11 @@ def cmd_render(args: argparse.Namespace) -> None:
                               progress=lambda m: print(m, flush=True))
         print(f"wrote {path}: {live.falls} falls in {args.seconds:g} s")
         return
-    run = open_run(args.run, world=_world_changes(args))
-    print(f"render: {args.run} -> {args.out}, {args.seconds:g} s", flush=True)
+    run = open_run(args.run, args.data, world=_world_changes(args))
+    start = f" from {args.start:g} s" if args.start else ""
+    print(f"render: {args.run} -> {args.out}, {args.seconds:g} s{start}", flush=True)
     path = render_tracking(run, args.out, args.seconds, args.clip, progress=lambda m: print(m, flush=True), at=at,
-                           ghost=args.ghost)
+                           ghost=args.ghost, start_s=args.start)
     print(f"wrote {path}")
 
 
@@ -1051,7 +1052,10 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("run", help="run folder")
     rd.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif, or FILE.png: a strip of moments (--at)")
     rd.add_argument("--seconds", type=float, default=10.0, help="length (default 10)")
+    rd.add_argument("--data", default=None, help="data spec to track (default: the run's own)")
     rd.add_argument("--clip", default=None, help="clip name (default: the first)")
+    rd.add_argument("--start", type=float, default=0.0, metavar="S",
+                    help="start at this second of the clip (default 0), e.g. where `eval` says episodes end")
     rd.add_argument("--at", default=None, metavar="T1,T2,...",
                     help="with a .png --out: the strip's moments in seconds (default four, evenly to --seconds)")
     _add_ghost_arg(rd)

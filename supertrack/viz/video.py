@@ -19,7 +19,8 @@ from supertrack.viz.render import GHOST_RGBA, PREDICTION_RGBA, Scene, write_vide
 VIDEO_FPS = 30.0
 
 
-def _shard(run: Run, clip: str | None, seed: int = 0) -> tuple[GymShard, int]:
+def _shard(run: Run, clip: str | None, seed: int = 0, start_s: float = 0.0) -> tuple[GymShard, int]:
+    """One character in the reference pose of ``clip`` (default: the first) at second ``start_s`` of it."""
     ref = run.reference
     shard = single_shard(run, seed)
     if clip is None:
@@ -28,8 +29,18 @@ def _shard(run: Run, clip: str | None, seed: int = 0) -> tuple[GymShard, int]:
         c = ref.names.index(clip)
     else:
         raise SupertrackError(f"unknown clip {clip!r}; known: {ref.names}")
-    shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))
+    shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([start_frame(run, c, start_s)]))
     return shard, c
+
+
+def start_frame(run: Run, c: int, start_s: float) -> int:
+    """The frame of clip ``c`` at second ``start_s``; a clear error where the clip has no such second (the
+    last frame has no next one to track, so it is not a start)."""
+    ref = run.reference
+    last_s = (int(ref.clip_len[c]) - 2) / ref.fps
+    if not 0.0 <= start_s <= last_s:
+        raise SupertrackError(f"--start {start_s:g}: clip {ref.names[c]!r} starts from 0 to {last_s:.2f} s")
+    return int(round(start_s * ref.fps))
 
 
 def _act(run: Run, shard: GymShard, policy=None):
@@ -81,15 +92,16 @@ def strip_steps(at: list[float] | None, seconds: float, fps: float) -> list[int]
 
 def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str | None = None,
                     width: int = 640, height: int = 480, progress=None, at: list[float] | None = None,
-                    ghost: str | None = None) -> Path:
-    """The simulated character following ``clip`` (default: the first) with the reference as a
+                    ghost: str | None = None, start_s: float = 0.0) -> Path:
+    """The simulated character following ``clip`` (default: the first) from its second ``start_s`` (in
+    the clip's own seconds, e.g. a stretch where `eval` says episodes end) with the reference as a
     translucent ghost, drawn at ``ghost`` (``character`` or ``world``, :mod:`supertrack.viz.ghost`;
     default: on the character on flat ground, in the world on rough ground). A non-cyclic clip that
     ends restarts from its first frame. ``.png`` gives a strip of the moments ``at`` (seconds, left to
     right in the order given; default four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
     gym = run.config.gym
     ghost = check_place(ghost or default_place(gym.terrain.kind))
-    shard, c = _shard(run, clip)
+    shard, c = _shard(run, clip, start_s=start_s)
     name = run.reference.names[c]
     fps = run.reference.fps
     strip = Path(out).suffix.lower() == ".png"
@@ -118,8 +130,9 @@ def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: in
         _act(run, shard)
         if i in want:
             scene.set_puppet(0, placed(shard.kinematic(0).kin[0], shard.sim[0], ghost))
-            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s   (ghost: mocap, {where})",
-                                      t=(i + 1) / fps))
+            clip_s = int(shard.t[0]) / fps  # the clip's own second (a --start, a restart)
+            frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s, clip {clip_s:.2f} s   "
+                                      f"(ghost: mocap, {where})", t=(i + 1) / fps))
         ref = run.reference
         if not bool(ref.cyclic[c]) and int(shard.t[0]) >= int(ref.clip_len[c]) - 1:
             shard.place(torch.tensor([0]), torch.tensor([c]), torch.tensor([0]))

@@ -157,6 +157,25 @@ def test_a_strip_of_the_tracking_shows_the_moments_asked(untrained_run, tmp_path
         render_tracking(untrained_run, tmp_path / "bad.png", ghost="beside")
 
 
+def test_a_render_starts_at_the_second_asked(untrained_run, tmp_path):
+    """render --start S: the character starts in the reference pose of the clip's second S (frame 60 S), so a strip
+    from 0.5 s is not the strip from 0 s; a second the clip does not have (the last frame has no next one) is refused,
+    naming the clip's range."""
+    from supertrack.viz.video import render_tracking, start_frame
+
+    ref = untrained_run.reference
+    last_s = (int(ref.clip_len[0]) - 2) / ref.fps
+    assert start_frame(untrained_run, 0, 0.5) == 30
+    assert start_frame(untrained_run, 0, last_s) == int(ref.clip_len[0]) - 2
+    for bad in (-0.1, last_s + 0.1):
+        with pytest.raises(SupertrackError, match=rf"--start {bad:g}: clip '{ref.names[0]}' starts from 0 to"):
+            start_frame(untrained_run, 0, bad)
+    early = imageio.imread(render_tracking(untrained_run, tmp_path / "a.png", at=[0.05], width=160, height=120))
+    later = imageio.imread(render_tracking(untrained_run, tmp_path / "b.png", at=[0.05], width=160, height=120,
+                                           start_s=0.5))
+    assert np.abs(early.astype(int) - later.astype(int)).mean() > 0.5, "a start at 0.5 s looks like one at 0 s"
+
+
 def test_a_video_of_the_steered_character(untrained_run, tmp_path):
     """render --control: the character tracks a motion-matching controller that a player drives (here one that
     asks to walk on along -Y), a video frame every other control step, and the controller moves as asked."""
