@@ -233,6 +233,7 @@ class GymShard:
         self._uniform = _Starts(START_POOL)  # see _take_starts
         self._before_falls = _Starts(FALL_POOL)
         self.falls = RecentFalls()
+        self.from_fall = torch.zeros(n, dtype=torch.bool)  # [N] the episode began before a remembered fall
         self.clip = torch.zeros(n, dtype=torch.long)
         self.t = torch.zeros(n, dtype=torch.long)
         self.done = self.failed = self.timed_out = torch.zeros(n, dtype=torch.bool)  # of the last step
@@ -259,16 +260,18 @@ class GymShard:
         ``fall_starts_s`` seconds (uniformly) before one of the shard's remembered falls.
 
         Each kind is drawn and placed a pool at a time (``START_POOL`` uniform starts, ``FALL_POOL``
-        starts before falls, so that those follow the falls of the last few iterations).
+        starts before falls, so that those follow the falls of the last few iterations). Also
+        ``from_fall [count]``: which of the starts are before a fall.
         """
         share = self.cfg.fall_starts
         if share <= 0 or not len(self.falls):
-            return self._uniform.take(count, self._draw_uniform)
+            return *self._uniform.take(count, self._draw_uniform), torch.zeros(count, dtype=torch.bool)
         before = int((torch.rand(count, generator=self.gen) < share).sum())
         parts = [self._uniform.take(count - before, self._draw_uniform),
                  self._before_falls.take(before, self._draw_before_falls)]
+        from_fall = torch.arange(count) >= count - before
         return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
-                Placement.cat([p[2] for p in parts]))
+                Placement.cat([p[2] for p in parts]), from_fall)
 
     def _draw_uniform(self, m: int) -> tuple[Tensor, Tensor, Placement]:
         ref = self.ref
@@ -287,7 +290,9 @@ class GymShard:
     def reset(self, idx: Tensor) -> None:
         """Put characters ``idx`` at random reference starts, lifted clear of the floor."""
         if idx.numel():
-            self._put(idx, *self._take_starts(idx.numel()))
+            clip, frame, placed, from_fall = self._take_starts(idx.numel())
+            self._put(idx, clip, frame, placed)
+            self.from_fall[idx] = from_fall
 
     def place(self, idx: Tensor, clip: Tensor, frame: Tensor) -> None:
         """Put characters ``idx`` in the reference pose of ``(clip, frame)``, lifted clear of the floor."""
@@ -301,6 +306,7 @@ class GymShard:
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
+        self.from_fall[idx] = False
         if self.sim is None:  # every character, at construction (copies: the rows may be the pool's)
             self.sim, self._kin_now = placed.sim.map(torch.clone), placed.kin.map(torch.clone)
             self._next = placed.next.map(torch.clone)
@@ -510,8 +516,8 @@ class GymShard:
                     for i, k, c, f in zip(idx.tolist(), n.tolist(), self.clip[idx].tolist(), fell[idx].tolist(),
                                           strict=True)]
         if self.cfg.fall_starts > 0:
-            down = idx[fell[idx]]
-            self.falls.add(self.clip[down], self.t[down])
+            down = fell[idx] if self.cfg.fall_memory == "all" else fell[idx] & ~self.from_fall[idx]
+            self.falls.add(self.clip[idx[down]], self.t[idx[down]])
         self.reset(idx)
         return episodes
 

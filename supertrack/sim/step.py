@@ -35,6 +35,7 @@ from supertrack.sim.terrain import Ground, TerrainConfig
 from supertrack.state import BodyState, FrameLayout
 
 START_POOL = 1024  # random starts a shard draws and places at a time
+FALL_MEMORIES = ("uniform", "all")  # GymConfig.fall_memory: whose falls the starts before falls follow
 
 Policy = Callable[[BodyState, BodyState], Tensor]
 """``policy(S [N, B], K_next [N, B]) -> offsets [N, J, 3]``."""
@@ -68,6 +69,10 @@ class GymConfig:
     # backflip, 3 seeds against 3, interleaved: behind at 10 and 15 minutes (docs/results.md), so off.
     fall_starts: float = 0.0
     fall_starts_s: float = 1.0
+    # Whose falls those starts are before: "uniform", the falls of episodes that began at a uniform start
+    # (the falls an evaluation sees); "all", every episode's, which feeds on itself: a spot no start
+    # survives refills the memory from the starts before it (on LaFAN1, obstacles1 held 2/3 of it).
+    fall_memory: str = "uniform"
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
     boxes: BoxConfig = field(default_factory=BoxConfig)  # boxes thrown at each character (none by default; §5.1.7)
 
@@ -93,6 +98,8 @@ def check_gym(cfg: GymConfig) -> None:
         raise SupertrackError(f"gym.targets={cfg.targets!r}: one of {list(TARGETS)}")
     if not 0.0 <= cfg.fall_starts <= 1.0:
         raise SupertrackError(f"gym.fall_starts={cfg.fall_starts!r}: a share of the starts, from 0 to 1")
+    if cfg.fall_memory not in FALL_MEMORIES:
+        raise SupertrackError(f"gym.fall_memory={cfg.fall_memory!r}: one of {list(FALL_MEMORIES)}")
     if cfg.fall_starts_s < 0.0:
         raise SupertrackError(f"gym.fall_starts_s={cfg.fall_starts_s!r}: seconds before a fall, 0 or more")
     try:

@@ -495,7 +495,7 @@ def test_starts_before_falls_take_their_share_and_are_placed_where_they_say(char
     try:
         shard = gym.shards[0]
         shard.falls.add(torch.tensor([0]), torch.tensor([30]))
-        clip, frame, placed = shard._take_starts(1000)
+        clip, frame, placed, from_fall = shard._take_starts(1000)
         again = shard.maths.place(clip, frame)
     finally:
         gym.close()
@@ -504,6 +504,38 @@ def test_starts_before_falls_take_their_share_and_are_placed_where_they_say(char
     assert abs(near - expected) < 4 * (expected * (1 - expected) / 1000) ** 0.5
     assert int(frame.max()) > 40  # the other half uniform
     assert torch.equal(placed.qpos, again.qpos) and torch.equal(placed.kin.pos, again.kin.pos)
+    assert bool(((frame >= 27) & (frame <= 30))[from_fall].all())  # the starts said to be before the fall are
+    assert abs(from_fall.double().mean().item() - 0.5) < 4 * (0.25 / 1000) ** 0.5
+
+
+def test_the_falls_remembered_are_those_of_uniform_starts_unless_all_are_asked(character: Character,
+                                                                               cyclic_ref: Reference):
+    """Every character starts at frame 0 (a uniform start's kind: placed, not before a fall) and falls at each
+    5th frame (a fall rule every state breaks, from frame 5), with fall_starts=1. The first falls (step 5) are
+    remembered, 8; the restarts are all before those falls, and their own falls (step 10) are remembered only
+    with gym.fall_memory=all (16), not by default (uniform: still 8), so a spot no start survives cannot fill
+    the memory from the starts before it. Another memory rule is refused, naming the setting."""
+    from supertrack.sim.step import check_gym
+
+    def remembered(**cfg) -> list[int]:
+        gym = make_gym(character, cyclic_ref, min_frames=5, fall_height=-1.0, fall_starts=1.0, fall_starts_s=0.05,
+                       **cfg)
+        try:
+            place_all(gym, 0)
+            counts = []
+            for _ in range(2):
+                ends = run(gym, 5)
+                assert [k for k, _ in ends] == [5] and len(ends[0][1]) == N and all(ep.fell for ep in ends[0][1])
+                counts.append(sum(len(s.falls) for s in gym.shards))
+                assert all(bool(s.from_fall.all()) for s in gym.shards)  # every restart is before a fall
+            return counts
+        finally:
+            gym.close()
+
+    assert remembered() == [N, N]
+    assert remembered(fall_memory="all") == [N, 2 * N]
+    with pytest.raises(SupertrackError, match=r"gym.fall_memory='some': one of \['uniform', 'all'\]"):
+        check_gym(GymConfig(fall_memory="some"))
 
 
 def test_a_gym_with_fall_starts_restarts_its_fallen_characters_just_before_their_falls(character: Character,
