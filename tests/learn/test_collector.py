@@ -140,3 +140,13 @@ def test_feed_is_one_pull_inline(gym: Gym, character: Character, reference: Refe
     inline.drain(wait_s=5.0)  # inline: nothing to wait for, so it returns at once
     assert time.time() - t0 < 4.0  # well under the 5 s a threaded gym would wait
     inline.stop()
+
+
+def test_the_log_says_how_much_of_the_fall_memory_one_clip_holds(gym: Gym):
+    """gym/fall_memory_top_share: the largest share of the remembered falls on one clip, over the gym's shards
+    (clips 0, 0, 0, 1: 0.75); nothing while no fall is remembered (no starts before falls, or none yet)."""
+    collector = Collector(gym, None, sigma=0.1, inline=True)
+    assert collector.stats() == {}
+    gym.shards[0].falls.add(torch.tensor([0, 0, 1]), torch.tensor([10, 11, 12]))
+    gym.shards[-1].falls.add(torch.tensor([0]), torch.tensor([13]))
+    assert collector.stats() == {"gym/fall_memory_top_share": 0.75}
