@@ -35,7 +35,7 @@ from supertrack.sim.terrain import Ground, TerrainConfig
 from supertrack.state import BodyState, FrameLayout
 
 START_POOL = 1024  # random starts a shard draws and places at a time
-FALL_MEMORIES = ("uniform", "all")  # GymConfig.fall_memory: whose falls the starts before falls follow
+FALL_MEMORIES = ("all", "uniform")  # GymConfig.fall_memory: whose falls the starts before falls follow
 
 Policy = Callable[[BodyState, BodyState], Tensor]
 """``policy(S [N, B], K_next [N, B]) -> offsets [N, J, 3]``."""
@@ -69,10 +69,11 @@ class GymConfig:
     # backflip, 3 seeds against 3, interleaved: behind at 10 and 15 minutes (docs/results.md), so off.
     fall_starts: float = 0.0
     fall_starts_s: float = 1.0
-    # Whose falls those starts are before: "uniform", the falls of episodes that began at a uniform start
-    # (the falls an evaluation sees); "all", every episode's, which feeds on itself: a spot no start
-    # survives refills the memory from the starts before it (on LaFAN1, obstacles1 held 2/3 of it).
-    fall_memory: str = "uniform"
+    # Whose falls those starts are before: "all", every episode's, which feeds on itself (a spot no start
+    # survives refills the memory from the starts before it: on LaFAN1, obstacles1 held 2/3 of it); or
+    # "uniform", only those of episodes that began at a uniform start (the falls an evaluation sees). On
+    # all of LaFAN1, one run each, "uniform" was no better per take (docs/results.md), so "all" stays.
+    fall_memory: str = "all"
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
     boxes: BoxConfig = field(default_factory=BoxConfig)  # boxes thrown at each character (none by default; §5.1.7)
 

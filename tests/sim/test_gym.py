@@ -508,13 +508,13 @@ def test_starts_before_falls_take_their_share_and_are_placed_where_they_say(char
     assert abs(from_fall.double().mean().item() - 0.5) < 4 * (0.25 / 1000) ** 0.5
 
 
-def test_the_falls_remembered_are_those_of_uniform_starts_unless_all_are_asked(character: Character,
-                                                                               cyclic_ref: Reference):
+def test_the_falls_remembered_are_every_episodes_or_only_those_of_uniform_starts(character: Character,
+                                                                                 cyclic_ref: Reference):
     """Every character starts at frame 0 (a uniform start's kind: placed, not before a fall) and falls at each
     5th frame (a fall rule every state breaks, from frame 5), with fall_starts=1. The first falls (step 5) are
-    remembered, 8; the restarts are all before those falls, and their own falls (step 10) are remembered only
-    with gym.fall_memory=all (16), not by default (uniform: still 8), so a spot no start survives cannot fill
-    the memory from the starts before it. Another memory rule is refused, naming the setting."""
+    remembered, 8; the restarts are all before those falls, and their own falls (step 10) are remembered too by
+    default (gym.fall_memory=all: 16), not with fall_memory=uniform (still 8), where a spot no start survives
+    cannot fill the memory from the starts before it. Another memory rule is refused, naming the setting."""
     from supertrack.sim.step import check_gym
 
     def remembered(**cfg) -> list[int]:
@@ -532,9 +532,9 @@ def test_the_falls_remembered_are_those_of_uniform_starts_unless_all_are_asked(c
         finally:
             gym.close()
 
-    assert remembered() == [N, N]
-    assert remembered(fall_memory="all") == [N, 2 * N]
-    with pytest.raises(SupertrackError, match=r"gym.fall_memory='some': one of \['uniform', 'all'\]"):
+    assert remembered() == [N, 2 * N]
+    assert remembered(fall_memory="uniform") == [N, N]
+    with pytest.raises(SupertrackError, match=r"gym.fall_memory='some': one of \['all', 'uniform'\]"):
         check_gym(GymConfig(fall_memory="some"))
 
 
