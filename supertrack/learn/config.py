@@ -151,7 +151,10 @@ def preset(name: str) -> TrainConfig:
         # error has fallen: ~850 iterations at 1e-3, ~350 at 3e-3, on walk); a buffer that turns over every
         # ~120 iterations at 256 samples an iteration (the paper's 150,000 frames would hold ~590
         # iterations of data); a policy batch of 64 windows, not 128: ~1.2-1.3x the iterations in the
-        # same minutes, every walk bar met in each seed (walk, 3 seeds against 3, interleaved).
+        # same minutes, every walk bar met in each seed (walk, 3 seeds against 3, interleaved); an
+        # average of the policy's weights (0.995) for eval and export, which does not change what is
+        # trained: 10-29% lower joint rotation error from 5 minutes on (walk, 3 seeds) and 7-15% from 10
+        # (spinkick, 2 seeds), each against its own trained weights, lagging them before that.
         # README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
@@ -160,7 +163,8 @@ def preset(name: str) -> TrainConfig:
             learner_threads=2,
             world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=3e-3, optimizer="muon",
                                          beta2=0.95),
-            policy=PolicyConfig(NetConfig(3, 256), batch=64, window=32, lr=3e-4, optimizer="muon", beta2=0.95),
+            policy=PolicyConfig(NetConfig(3, 256), batch=64, window=32, lr=3e-4, optimizer="muon", beta2=0.95,
+                                ema=0.995),
             buffer_frames=30_000,
         )
     if name == "paper":

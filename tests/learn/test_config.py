@@ -13,7 +13,7 @@ from supertrack.learn.networks import NetConfig
 
 
 def test_presets_carry_their_names_and_sizes():
-    """'cpu' and 'paper' are the known presets; 'paper' has Table 1's sizes."""
+    """'cpu' and 'paper' are the known presets; 'paper' has Table 1's sizes (and no average of the weights)."""
     cpu, paper = preset("cpu"), preset("paper")
     assert cpu.preset == "cpu" and paper.preset == "paper"
     assert paper.world_model.net == NetConfig(5, 1024) and paper.policy.net == NetConfig(5, 1024)
@@ -26,6 +26,7 @@ def test_presets_carry_their_names_and_sizes():
     assert cpu.world_model.window == 8 and cpu.policy.window == 32
     assert (cpu.world_model.lr, cpu.policy.lr) == (3e-3, 3e-4)  # README "Presets": 3x the paper's each
     assert (cpu.world_model.batch, cpu.policy.batch) == (256, 64)  # README "Presets": small batches, more iterations
+    assert (cpu.policy.ema, paper.policy.ema) == (0.995, 0.0)  # the weight average: the cpu preset's, not Table 1's
 
 
 def test_unknown_preset_is_a_value_error():

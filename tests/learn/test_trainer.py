@@ -472,7 +472,9 @@ def test_policy_weight_average_is_kept_saved_and_restored(character: Character, 
         assert state_equal(back.policy_ema.state_dict(), tr.policy_ema.state_dict())
     finally:
         close(back)
-    plain = make_trainer(character, reference, tmp_path / "plain")
+    off = tiny_config()
+    off.policy.ema = 0.0  # the cpu preset keeps an average (0.995); 0 turns it off
+    plain = make_trainer(character, reference, tmp_path / "plain", cfg=off)
     try:
         assert plain.policy_ema is None and "policy_ema" not in plain.state_dict()
     finally:
