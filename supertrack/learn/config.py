@@ -153,7 +153,7 @@ def preset(name: str) -> TrainConfig:
         # iterations of data); a policy batch of 64 windows, not 128: ~1.2-1.3x the iterations in the
         # same minutes, every walk bar met in each seed (walk, 3 seeds against 3, interleaved); an
         # average of the policy's weights (0.995) for eval and export, which does not change what is
-        # trained: 10-29% lower joint rotation error from 5 minutes on (walk, 3 seeds) and 7-15% from 10
+        # trained: 9-29% lower median joint rotation error from 5 minutes on (walk, 3 seeds), 7-15% from 10
         # (spinkick, 2 seeds), each against its own trained weights, lagging them before that.
         # README: "Presets" has the figures.
         return TrainConfig(
