@@ -504,7 +504,7 @@ def test_starts_before_falls_take_their_share_and_are_placed_where_they_say(char
     assert abs(near - expected) < 4 * (expected * (1 - expected) / 1000) ** 0.5
     assert int(frame.max()) > 40  # the other half uniform
     assert torch.equal(placed.qpos, again.qpos) and torch.equal(placed.kin.pos, again.kin.pos)
-    assert bool(((frame >= 27) & (frame <= 30))[from_fall].all())  # the starts said to be before the fall are
+    assert bool(((frame >= 27) & (frame <= 30))[from_fall].all())  # each start said to be before the fall is
     assert abs(from_fall.double().mean().item() - 0.5) < 4 * (0.25 / 1000) ** 0.5
 
 
