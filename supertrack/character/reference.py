@@ -109,6 +109,12 @@ class Reference:
         shift = cycles.to(self.carry.dtype)[:, None] * self.carry[clip]
         return self.clip_start[clip] + local, shift
 
+    def clip_frame(self, clip: Tensor, t: Tensor) -> Tensor:
+        """Frame ``t`` of ``clip`` counted within the clip (a cyclic clip's within its loop, others
+        clamped to their last frame), as :meth:`frame_index` finds it. ``[N] -> [N]``."""
+        row, _ = self.frame_index(clip, t)
+        return row - self.clip_start[clip]
+
     def lookup(self, clip: Tensor, t: Tensor) -> KinematicFrame:
         """Kinematic state, joint rotations and joint velocities at ``(clip, t)``, batch ``[N]``."""
         row, shift = self.frame_index(clip, t)

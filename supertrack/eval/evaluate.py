@@ -119,12 +119,11 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
 def where_fell(reference: Reference, clips: list[torch.Tensor], frames: list[torch.Tensor]) -> list[dict]:
     """``{"clip": name, "t_s": second of the clip}`` for each ``(clip, frame)`` of the falls (``clips``,
     ``frames``: chunks of ``[k]`` each), a cyclic clip's frame taken within its loop
-    (``Reference.frame_index``); sorted by clip order, then time."""
+    (``Reference.clip_frame``); sorted by clip order, then time."""
     if not clips:
         return []
     clip = torch.cat(clips)
-    row, _ = reference.frame_index(clip, torch.cat(frames))
-    rows = sorted(zip(clip.tolist(), (row - reference.clip_start[clip]).tolist(), strict=True))
+    rows = sorted(zip(clip.tolist(), reference.clip_frame(clip, torch.cat(frames)).tolist(), strict=True))
     return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2)} for c, f in rows]
 
 

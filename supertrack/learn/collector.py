@@ -152,8 +152,8 @@ class Collector:
     def stats(self) -> dict[str, float]:
         """For the log: with starts before falls (``gym.fall_starts``), the largest share of the gym's
         remembered falls that one clip holds, ``gym/fall_memory_top_share`` (near 1, one clip's falls
-        decide where those starts go: with ``gym.fall_memory=all`` on LaFAN1, obstacles1's 2/3)."""
-        clips = torch.cat([s.falls.clip[: len(s.falls)] for s in self.gym.shards])
+        decide where those starts go)."""
+        clips = torch.cat([s.falls.clips() for s in self.gym.shards])
         if not clips.numel():
             return {}
         return {"gym/fall_memory_top_share": float(torch.bincount(clips).max()) / clips.numel()}

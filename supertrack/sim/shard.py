@@ -155,6 +155,10 @@ class RecentFalls:
         self.clip[at], self.frame[at] = clip, frame
         self.added += clip.numel()
 
+    def clips(self) -> Tensor:
+        """``[len(self)]`` the clip of each remembered fall."""
+        return self.clip[: len(self)]
+
     def draw(self, count: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """``count`` of the remembered falls, uniformly with replacement."""
         pick = torch.randint(len(self), (count,), generator=generator)
@@ -290,15 +294,14 @@ class GymShard:
     def reset(self, idx: Tensor) -> None:
         """Put characters ``idx`` at random reference starts, lifted clear of the floor."""
         if idx.numel():
-            clip, frame, placed, from_fall = self._take_starts(idx.numel())
-            self._put(idx, clip, frame, placed)
-            self.from_fall[idx] = from_fall
+            self._put(idx, *self._take_starts(idx.numel()))
 
     def place(self, idx: Tensor, clip: Tensor, frame: Tensor) -> None:
         """Put characters ``idx`` in the reference pose of ``(clip, frame)``, lifted clear of the floor."""
         self._put(idx, clip, frame, self.maths.place(clip, frame))
 
-    def _put(self, idx: Tensor, clip: Tensor, frame: Tensor, placed: Placement) -> None:
+    def _put(self, idx: Tensor, clip: Tensor, frame: Tensor, placed: Placement,
+             from_fall: Tensor | bool = False) -> None:
         ids = idx.numpy()
         self.state[ids, 0] = 0.0
         self.state[ids, 1 : 1 + self.layout.nq] = placed.qpos.numpy()
@@ -306,7 +309,7 @@ class GymShard:
         self.clip[idx] = clip
         self.t[idx] = frame
         self.slots.length[idx] = 0
-        self.from_fall[idx] = False
+        self.from_fall[idx] = from_fall
         if self.sim is None:  # every character, at construction (copies: the rows may be the pool's)
             self.sim, self._kin_now = placed.sim.map(torch.clone), placed.kin.map(torch.clone)
             self._next = placed.next.map(torch.clone)

@@ -72,7 +72,8 @@ class GymConfig:
     # Whose falls those starts are before: "all", every episode's, which feeds on itself (a spot no start
     # survives refills the memory from the starts before it: on LaFAN1, obstacles1 held 2/3 of it); or
     # "uniform", only those of episodes that began at a uniform start (the falls an evaluation sees). On
-    # all of LaFAN1, one run each, "uniform" was no better per take (docs/results.md), so "all" stays.
+    # all of LaFAN1 "uniform" was no better per take in one run against runs of another stretch of
+    # the day (docs/results.md): an anecdote, not an A/B, so the default stays the rule measured before.
     fall_memory: str = "all"
     terrain: TerrainConfig = field(default_factory=TerrainConfig)  # the ground (flat by default; paper §4.2)
     boxes: BoxConfig = field(default_factory=BoxConfig)  # boxes thrown at each character (none by default; §5.1.7)

@@ -10,7 +10,6 @@ import numpy as np
 import torch
 
 from supertrack.errors import SupertrackError
-from supertrack.eval.evaluate import where_fell
 from supertrack.eval.run import Run
 from supertrack.sim.shard import GymShard
 from supertrack.viz.ghost import check_place, default_place, placed
@@ -131,7 +130,7 @@ def _track(run: Run, shard: GymShard, scene: Scene, c: int, name: str, steps: in
         _act(run, shard)
         if i in want:
             scene.set_puppet(0, placed(shard.kinematic(0).kin[0], shard.sim[0], ghost))
-            clip_s = where_fell(run.reference, [shard.clip[:1]], [shard.t[:1]])[0]["t_s"]  # within a cyclic loop
+            clip_s = int(run.reference.clip_frame(shard.clip[:1], shard.t[:1])) / fps  # within a cyclic loop
             frames.append(scene.frame(_qpos(shard), f"{name}   t = {(i + 1) / fps:5.2f} s, clip {clip_s:.2f} s   "
                                       f"(ghost: mocap, {where})", t=(i + 1) / fps))
         ref = run.reference
