@@ -49,6 +49,9 @@ class PolicyConfig:
     window_grad_cap: float = 0.0  # cap each window's state gradient at this x the batch median (0: off)
     survival_weight: float = 0.0  # weight of the soft survival term of the imagined rollout (0: off)
     ema: float = 0.0  # decay of an average of the policy's weights, used by eval and export (0: off)
+    # The average's decay ramps up as min(ema, (1 + t) / (10 + t)) at iteration t (TensorFlow's
+    # ExponentialMovingAverage with num_updates), so the first minutes' average does not lag behind.
+    ema_warmup: bool = False
 
 
 @dataclass

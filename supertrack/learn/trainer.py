@@ -401,9 +401,10 @@ class Trainer:
                 self.diag.update({"policy/window_grad_max": float(per_window.max()),
                                   "policy/window_grad_median": float(per_window.median())})
             if self.policy_ema is not None:
+                decay = ema_decay(c.ema, self.iteration, c.ema_warmup)
                 with torch.no_grad():
                     for e, p in zip(self.policy_ema.parameters(), self.models.policy.parameters(), strict=True):
-                        e.lerp_(p.detach(), 1.0 - c.ema)
+                        e.lerp_(p.detach(), 1.0 - decay)
         return self._record_terms("policy", terms, norm is not None)
 
     def diagnostics(self) -> dict[str, float]:
@@ -510,6 +511,13 @@ class Trainer:
         self.log.write(row, budget, {
             "wm": {k: v for k, v in terms.items() if k.startswith("world_model/")},
             "pol": {k: v for k, v in terms.items() if k.startswith("policy/")}})
+
+
+def ema_decay(ema: float, update: int, warmup: bool) -> float:
+    """The weight average's decay at iteration ``update`` (0 the first): ``ema``, or with ``warmup``
+    ``min(ema, (1 + t) / (10 + t))``, which keeps the first iterations' average near the trained
+    weights (0.1 at the first, 0.9 at the 81st, 0.995 from the 1,791st on for ``ema=0.995``)."""
+    return min(ema, (1.0 + update) / (10.0 + update)) if warmup else ema
 
 
 def max_rss_mb() -> float:

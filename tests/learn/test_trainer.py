@@ -19,7 +19,7 @@ from supertrack.learn import checkpoint
 from supertrack.learn.collector import Collector
 from supertrack.learn.config import TrainConfig, apply_overrides, load_yaml, preset
 from supertrack.learn.networks import NetConfig
-from supertrack.learn.trainer import Trainer
+from supertrack.learn.trainer import Trainer, ema_decay
 
 
 def tiny_config(seed: int = 0) -> TrainConfig:
@@ -479,6 +479,26 @@ def test_policy_weight_average_is_kept_saved_and_restored(character: Character, 
         assert plain.policy_ema is None and "policy_ema" not in plain.state_dict()
     finally:
         close(plain)
+
+
+def test_the_weight_average_warms_up_its_decay(character: Character, reference: Reference, tmp_path: Path):
+    """policy.ema_warmup: the decay at iteration t is min(ema, (1 + t) / (10 + t)), so the first update
+    keeps 0.1 of the start and 0.9 of the trained weights; without it the decay is ema from the first."""
+    assert [ema_decay(0.995, t, True) for t in (0, 80, 1789, 1790, 5000)] == pytest.approx(
+        [0.1, 0.9, 1790 / 1799, 0.995, 0.995])
+    assert ema_decay(0.995, 0, False) == 0.995
+    cfg = tiny_config()
+    cfg.policy.ema, cfg.policy.ema_warmup = 0.995, True
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        start = snapshot(tr.models.policy)
+        train(tr, 1)
+        after = snapshot(tr.models.policy)
+        w = "net.0.weight"
+        assert torch.allclose(tr.policy_ema.state_dict()[w], 0.1 * start[w] + 0.9 * after[w], atol=1e-7)
+    finally:
+        close(tr)
 
 
 def test_the_weight_average_does_not_change_what_a_run_learns(character: Character, reference: Reference,
