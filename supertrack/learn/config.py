@@ -50,7 +50,7 @@ class PolicyConfig:
     survival_weight: float = 0.0  # weight of the soft survival term of the imagined rollout (0: off)
     ema: float = 0.0  # decay of an average of the policy's weights, used by eval and export (0: off)
     # The average's decay ramps up as min(ema, (1 + t) / (10 + t)) at iteration t (TensorFlow's
-    # ExponentialMovingAverage with num_updates), so the first minutes' average does not lag behind.
+    # ExponentialMovingAverage with num_updates), so the first minutes' average lags the trained weights less.
     ema_warmup: bool = False
 
 
@@ -157,7 +157,10 @@ def preset(name: str) -> TrainConfig:
         # same minutes, every walk bar met in each seed (walk, 3 seeds against 3, interleaved); an
         # average of the policy's weights (0.995) for eval and export, which does not change what is
         # trained: 9-29% lower median joint rotation error from 5 minutes on (walk, 3 seeds), 7-15% from 10
-        # (spinkick, 2 seeds), each against its own trained weights, lagging them before that.
+        # (spinkick, 2 seeds), each against its own trained weights, lagging them before that; its
+        # decay warmed up (min(0.995, (1+t)/(10+t))), which takes most of that lag out of the first
+        # minutes (walk at 2.5 minutes, 6 runs: the median average-minus-trained 0.48 lower without,
+        # 0.03 higher with) and is the same rule after 1,790 iterations.
         # README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",
@@ -167,7 +170,7 @@ def preset(name: str) -> TrainConfig:
             world_model=WorldModelConfig(NetConfig(3, 256), batch=256, window=8, lr=3e-3, optimizer="muon",
                                          beta2=0.95),
             policy=PolicyConfig(NetConfig(3, 256), batch=64, window=32, lr=3e-4, optimizer="muon", beta2=0.95,
-                                ema=0.995),
+                                ema=0.995, ema_warmup=True),
             buffer_frames=30_000,
         )
     if name == "paper":

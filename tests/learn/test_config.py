@@ -27,6 +27,7 @@ def test_presets_carry_their_names_and_sizes():
     assert (cpu.world_model.lr, cpu.policy.lr) == (3e-3, 3e-4)  # README "Presets": 3x the paper's each
     assert (cpu.world_model.batch, cpu.policy.batch) == (256, 64)  # README "Presets": small batches, more iterations
     assert (cpu.policy.ema, paper.policy.ema) == (0.995, 0.0)  # the weight average: the cpu preset's, not Table 1's
+    assert cpu.policy.ema_warmup and not paper.policy.ema_warmup  # its decay warmed up (README "Presets")
 
 
 def test_unknown_preset_is_a_value_error():

@@ -452,7 +452,7 @@ def test_policy_weight_average_is_kept_saved_and_restored(character: Character, 
     """With policy.ema, an average of the policy's weights follows the trained ones (e_t = d e + (1 - d) p), is
     saved in the checkpoint and restored on resume; without it the checkpoint holds none."""
     cfg = tiny_config()
-    cfg.policy.ema = 0.5
+    cfg.policy.ema, cfg.policy.ema_warmup = 0.5, False  # the decay as set from the first update (no warm-up)
     tr = make_trainer(character, reference, tmp_path, cfg=cfg)
     try:
         fill(tr)
