@@ -159,8 +159,9 @@ def preset(name: str) -> TrainConfig:
         # trained: 9-29% lower median joint rotation error from 5 minutes on (walk, 3 seeds), 7-15% from 10
         # (spinkick, 2 seeds), each against its own trained weights, lagging them before that; its
         # decay warmed up (min(0.995, (1+t)/(10+t))), which takes most of that lag out of the first
-        # minutes (walk at 2.5 minutes, 6 runs: the median average-minus-trained 0.48 lower without,
-        # 0.03 higher with) and is the same rule after 1,790 iterations.
+        # minutes (walk at 2.5 minutes, the average's episode length minus its own trained weights',
+        # median over runs: -0.48 without, 3 runs; +0.03 with, 6 runs) and is the same rule after
+        # 1,790 iterations.
         # README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",

@@ -513,11 +513,11 @@ class Trainer:
             "pol": {k: v for k, v in terms.items() if k.startswith("policy/")}})
 
 
-def ema_decay(ema: float, update: int, warmup: bool) -> float:
-    """The weight average's decay at iteration ``update`` (0 the first): ``ema``, or with ``warmup``
+def ema_decay(ema: float, iteration: int, warmup: bool) -> float:
+    """The weight average's decay at ``iteration`` t (0 the first): ``ema``, or with ``warmup``
     ``min(ema, (1 + t) / (10 + t))``, which keeps the first iterations' average near the trained
     weights (0.1 at the first, 0.9 at the 81st, 0.995 from the 1,791st on for ``ema=0.995``)."""
-    return min(ema, (1.0 + update) / (10.0 + update)) if warmup else ema
+    return min(ema, (1.0 + iteration) / (10.0 + iteration)) if warmup else ema
 
 
 def max_rss_mb() -> float:

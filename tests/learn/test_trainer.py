@@ -447,21 +447,22 @@ def test_policy_learning_rate_boost_lasts_until_the_curve_passes_its_mark(charac
         close(tr)
 
 
+@pytest.mark.parametrize("ema, warmup, kept", [(0.5, False, 0.5), (0.995, True, 0.1)])
 def test_policy_weight_average_is_kept_saved_and_restored(character: Character, reference: Reference,
-                                                          tmp_path: Path):
-    """With policy.ema, an average of the policy's weights follows the trained ones (e_t = d e + (1 - d) p), is
-    saved in the checkpoint and restored on resume; without it the checkpoint holds none."""
+                                                          tmp_path: Path, ema: float, warmup: bool, kept: float):
+    """With policy.ema, an average of the policy's weights follows the trained ones (e_t = d e + (1 - d) p:
+    d = ema, or with policy.ema_warmup 0.1 at the first update), is saved in the checkpoint and restored on
+    resume; without it the checkpoint holds none."""
     cfg = tiny_config()
-    cfg.policy.ema, cfg.policy.ema_warmup = 0.5, False  # the decay as set from the first update (no warm-up)
+    cfg.policy.ema, cfg.policy.ema_warmup = ema, warmup
     tr = make_trainer(character, reference, tmp_path, cfg=cfg)
     try:
         fill(tr)
         start = snapshot(tr.models.policy)
         train(tr, 1)
         after = snapshot(tr.models.policy)
-        ema = tr.policy_ema.state_dict()
         w = "net.0.weight"
-        assert torch.allclose(ema[w], 0.5 * start[w] + 0.5 * after[w], atol=1e-7)
+        assert torch.allclose(tr.policy_ema.state_dict()[w], kept * start[w] + (1 - kept) * after[w], atol=1e-7)
         tr.save()
     finally:
         close(tr)
@@ -481,24 +482,12 @@ def test_policy_weight_average_is_kept_saved_and_restored(character: Character, 
         close(plain)
 
 
-def test_the_weight_average_warms_up_its_decay(character: Character, reference: Reference, tmp_path: Path):
-    """policy.ema_warmup: the decay at iteration t is min(ema, (1 + t) / (10 + t)), so the first update
-    keeps 0.1 of the start and 0.9 of the trained weights; without it the decay is ema from the first."""
+def test_the_weight_averages_decay_warms_up_as_min_ema_and_1_plus_t_over_10_plus_t():
+    """policy.ema_warmup: the decay at iteration t (0 the first) is min(ema, (1 + t) / (10 + t)), reaching
+    0.995 at t = 1,790; without the warm-up it is ema from the first."""
     assert [ema_decay(0.995, t, True) for t in (0, 80, 1789, 1790, 5000)] == pytest.approx(
         [0.1, 0.9, 1790 / 1799, 0.995, 0.995])
     assert ema_decay(0.995, 0, False) == 0.995
-    cfg = tiny_config()
-    cfg.policy.ema, cfg.policy.ema_warmup = 0.995, True
-    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
-    try:
-        fill(tr)
-        start = snapshot(tr.models.policy)
-        train(tr, 1)
-        after = snapshot(tr.models.policy)
-        w = "net.0.weight"
-        assert torch.allclose(tr.policy_ema.state_dict()[w], 0.1 * start[w] + 0.9 * after[w], atol=1e-7)
-    finally:
-        close(tr)
 
 
 def test_the_weight_average_does_not_change_what_a_run_learns(character: Character, reference: Reference,
