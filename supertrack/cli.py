@@ -1043,8 +1043,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "evaluates the trained weights themselves (as the same run without the average)")
     _add_world_args(ev, "the run's own")
     ev.add_argument("--no-drift-end", action="store_true",
-                    help="on rough ground, end episodes by falls only, not also when the root has drifted 1 m or "
-                         "turned 90 degrees from the reference's (paper §4.2)")
+                    help="on rough ground (or with gym.drift_on_flat), end episodes by falls only, not also when the "
+                         "root has drifted 1 m or turned 90 degrees from the reference's (paper §4.2)")
     ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ev.set_defaults(fn=cmd_eval)
 

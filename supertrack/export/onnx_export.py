@@ -29,6 +29,7 @@ from supertrack.export.graph import OPSET, ExportedPolicy, example_inputs, refer
 from supertrack.export.runtime import INPUTS, OUTPUTS
 from supertrack.export.sidecar import reference_arrays, sidecar
 from supertrack.learn.networks import Policy
+from supertrack.sim.step import sees_drift
 from supertrack.state import BodyState
 
 PRECISIONS = ("fp32", "int8")
@@ -180,6 +181,9 @@ def export_run(run, out: str | Path, precision: str = "fp32", check_frames: int 
         raise SupertrackError(f"{run.path}: export takes policies of flat ground; this run's sees the heights of "
                               f"{gym.terrain.kind} ground and the roots' drift (§4.2), which the ONNX graph has no "
                               "inputs for yet")
+    if sees_drift(gym):
+        raise SupertrackError(f"{run.path}: this run's policy sees the roots' drift on flat ground "
+                              "(gym.drift_on_flat, §4.2), which the ONNX graph has no inputs for yet")
     out.parent.mkdir(parents=True, exist_ok=True)
     policy = run.models.policy.cpu().eval()
     write_policy(policy, char, out, precision, gym.target_velocity)

@@ -99,8 +99,9 @@ class WorldModel(nn.Module):
 
 
 class Policy(nn.Module):
-    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]`` (on rough ground also the roots'
-    drift, :func:`~supertrack.learn.features.root_drift`); hinge offsets on their axis."""
+    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]`` (with a ground, rough or flat with
+    ``gym.drift_on_flat``, also the roots' drift, :func:`~supertrack.learn.features.root_drift`); hinge
+    offsets on their axis."""
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
                  hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0,
@@ -108,7 +109,8 @@ class Policy(nn.Module):
         """``init_scale`` multiplies the last layer's initial weights (and, unless it is 1, zeroes its bias),
         so that a small value starts the policy near plain PD (zero offsets). ``absolute``: the outputs
         are the targets themselves, not offsets from the mocap (``gym.targets=absolute``). ``ground``:
-        rough ground (§4.2): heights above it, and the drift of the simulated root from the reference's."""
+        (§4.2, :func:`~supertrack.sim.step.policy_ground`) heights above it, and the drift of the simulated
+        root from the reference's."""
         super().__init__()
         self.joints = joints
         self.alpha = alpha
@@ -124,8 +126,8 @@ class Policy(nn.Module):
                 self.net[-1].bias.zero_()
 
     def features(self, sim: BodyState, kin_next: BodyState) -> Tensor:
-        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)`` (on
-        rough ground, then ``root_drift(S, K_next)`` ``[..., 9]``)."""
+        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)`` (with a
+        ground, then ``root_drift(S, K_next)`` ``[..., 9]``)."""
         g = self.ground
         parts = [self.state_norm(local(sim, g).flat()), self.state_norm(local(kin_next, g).flat())]
         if g is not None:

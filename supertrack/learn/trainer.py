@@ -45,6 +45,7 @@ from supertrack.learn.networks import PREDICTS, Policy, WorldModel
 from supertrack.learn.optim import OPTIMIZERS, make_optimizer, step_factor
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
+from supertrack.sim.step import policy_ground
 from supertrack.sim.terrain import Ground
 
 LOSS_WEIGHTS = ("reference", "first_batch")
@@ -75,10 +76,12 @@ class Models:
 
 def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) -> Models:
     b, j = character.num_bodies, character.num_joints
-    ground = Ground.of(cfg.gym.terrain)  # rough ground: both networks see heights above it (§4.2)
-    wm = WorldModel(b, j, cfg.world_model.net, stats, cfg.world_model.predicts, ground)
+    # rough ground: both networks see heights above it (§4.2); the policy, also the roots' drift (gym.drift_on_flat:
+    # on flat ground too)
+    wm = WorldModel(b, j, cfg.world_model.net, stats, cfg.world_model.predicts, Ground.of(cfg.gym.terrain))
     pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha,
-                 init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute", ground=ground)
+                 init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute",
+                 ground=policy_ground(cfg.gym))
     return Models(wm, pol)
 
 

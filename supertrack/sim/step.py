@@ -57,8 +57,12 @@ class GymConfig:
     max_frames: int = 512  # an episode ends at this length (0: no cap, as in evaluation)
     min_frames: int = 48  # falls are not checked before this many frames
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
-    drift_m: float = 1.0  # on rough ground, the root this far from the reference's (m) is a fall too (§4.2)
-    drift_rad: float = math.pi / 2  # or turned this far from it
+    drift_m: float = 1.0  # where the drift counts (sees_drift), the root this far from the reference's (m) is a fall
+    drift_rad: float = math.pi / 2  # too (§4.2), or turned this far from it
+    # The roots' drift of §4.2 on flat ground too: the policy sees the simulated root's world offset and turn
+    # from the reference's, learns the rpos/rrot losses, and episodes end beyond drift_m or drift_rad. Without
+    # it, flat ground's policy tracks the pose in its own frame and wanders off the mocap's path (viz/ghost.py).
+    drift_on_flat: bool = False
     alpha: float = ALPHA  # rad, offset scale
     targets: str = "offset"  # the policy's output: "offset" from the mocap's rotation, or "absolute" (§6)
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
@@ -118,12 +122,24 @@ def has_fallen(sim_pos: Tensor, ref_head_z: Tensor, head: int, length: Tensor, c
     return ((sim_pos[:, head, 2] - ref_head_z).abs() > cfg.fall_height) & (length >= cfg.min_frames)
 
 
+def sees_drift(cfg: GymConfig) -> bool:
+    """Whether the roots' drift (paper §4.2) is seen by the policy, learnt and ends episodes: on rough
+    ground always, on flat ground with ``cfg.drift_on_flat``."""
+    return cfg.terrain.kind != "flat" or cfg.drift_on_flat
+
+
+def policy_ground(cfg: GymConfig) -> Ground | None:
+    """The ground the policy is built with: the terrain's on rough ground, flat ground's (height 0
+    everywhere) with ``drift_on_flat``, none otherwise (heights are world z, no drift inputs)."""
+    return (Ground.of(cfg.terrain) or Ground.level()) if sees_drift(cfg) else None
+
+
 def has_drifted(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -> Tensor:
-    """On rough ground (paper §4.2), the simulated root more than ``cfg.drift_m`` from the tracked
-    reference's, or turned more than ``cfg.drift_rad`` from it, once the episode is ``cfg.min_frames``
-    long (there the reference's ground is no longer the character's); never on flat ground.
-    ``sim``, ``ref``: ``[N, B]`` -> ``[N]``."""
-    if cfg.terrain.kind == "flat":
+    """Where the drift counts (:func:`sees_drift`), the simulated root more than ``cfg.drift_m`` from
+    the tracked reference's, or turned more than ``cfg.drift_rad`` from it, once the episode is
+    ``cfg.min_frames`` long (on rough ground the reference's ground is then no longer the character's);
+    never otherwise. ``sim``, ``ref``: ``[N, B]`` -> ``[N]``."""
+    if not sees_drift(cfg):
         return torch.zeros(sim.pos.shape[0], dtype=torch.bool, device=sim.pos.device)
     far = (sim.pos[:, 0] - ref.pos[:, 0]).norm(dim=-1) > cfg.drift_m
     turned = quat_angle(sim.rot[:, 0], ref.rot[:, 0]) > cfg.drift_rad

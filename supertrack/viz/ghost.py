@@ -8,7 +8,8 @@ is moved on the ground onto the simulated root: turned about the vertical by the
 two roots and shifted so that its root is above the simulated one, its heights kept. That shows what
 the policy tracks. On rough ground the reference stands on the ground under the mocap's root, and a
 policy trained there tracks the mocap's place (it is told the world difference, and episodes end
-beyond 1 m or 90 degrees, paper §4.2): there the ghost is drawn where the mocap is.
+beyond 1 m or 90 degrees, paper §4.2): there the ghost is drawn where the mocap is. So it is for a
+policy trained on flat ground with the drift too (``gym.drift_on_flat``).
 """
 
 from __future__ import annotations
@@ -18,14 +19,16 @@ from torch import Tensor
 
 from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_conj, quat_mul, quat_rotate, quat_twist
+from supertrack.sim.step import GymConfig, sees_drift
 from supertrack.state import BodyState
 
 GHOST_PLACES = ("character", "world")
 
 
-def default_place(terrain_kind: str) -> str:
-    """``character`` on flat ground, ``world`` on rough ground (see the module docstring)."""
-    return "character" if terrain_kind == "flat" else "world"
+def default_place(gym: GymConfig) -> str:
+    """``world`` where the policy tracks the mocap's place (rough ground, or ``gym.drift_on_flat``),
+    ``character`` otherwise (see the module docstring)."""
+    return "world" if sees_drift(gym) else "character"
 
 
 def check_place(place: str) -> str:

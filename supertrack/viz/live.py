@@ -66,7 +66,7 @@ class LiveCharacter:
     def __init__(self, run: Run, clip: str | None = None, seed: int = 0, ghost: str | None = None):
         self.run = run
         # where ghost() draws the reference: on the character or in the world (supertrack.viz.ghost)
-        self.ghost_place = check_place(ghost or default_place(run.config.gym.terrain.kind))
+        self.ghost_place = check_place(ghost or default_place(run.config.gym))
         self.fps = float(run.reference.fps)
         self.shard = single_shard(run, seed)
         self.clip = 0

@@ -100,7 +100,7 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     ends restarts from its first frame. ``.png`` gives a strip of the moments ``at`` (seconds, left to
     right in the order given; default four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
     gym = run.config.gym
-    ghost = check_place(ghost or default_place(gym.terrain.kind))
+    ghost = check_place(ghost or default_place(gym))
     shard, c = _shard(run, clip, start_s=start_s)
     name = run.reference.names[c]
     fps = run.reference.fps

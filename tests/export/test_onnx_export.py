@@ -180,14 +180,23 @@ def test_unknown_precision_is_refused(character: Character, reference: Reference
         write_policy(small_policy(character, reference), character, tmp_path / "p.onnx", precision="bf16")
 
 
-def test_a_run_of_absolute_targets_is_refused(character: Character, reference: Reference, tmp_path: Path):
-    """The graph builds exp(alpha/2 o) (x) k: a gym.targets=absolute run (the paper's comparison setting) is
-    refused with the reason, and nothing is written."""
+@pytest.mark.parametrize("setting, value, message", [
+    ("targets", "absolute", "export takes policies of offset targets.*gym.targets=absolute"),
+    ("terrain", "rough", "export takes policies of flat ground.*rough ground and the roots' drift"),
+    ("drift_on_flat", True, "sees the roots' drift on flat ground.*gym.drift_on_flat")])
+def test_a_run_the_graph_has_no_inputs_or_outputs_for_is_refused(character: Character, reference: Reference,
+                                                                 tmp_path: Path, setting: str, value, message: str):
+    """The graph builds exp(alpha/2 o) (x) k from Local(S) and Local(K) only: a gym.targets=absolute run (the paper's
+    comparison setting), one of rough ground and one with the drift on flat ground (both see the roots' drift, §4.2)
+    are refused with the reason, and nothing is written."""
     from supertrack.errors import SupertrackError
 
     run = make_run(character, reference, tmp_path)
-    run.config.gym.targets = "absolute"
-    with pytest.raises(SupertrackError, match="export takes policies of offset targets.*gym.targets=absolute"):
+    if setting == "terrain":
+        run.config.gym.terrain.kind = value
+    else:
+        setattr(run.config.gym, setting, value)
+    with pytest.raises(SupertrackError, match=message):
         export_run(run, tmp_path / "out" / "p.onnx")
     assert not (tmp_path / "out").exists()
 

@@ -20,7 +20,7 @@ from supertrack.character.reference import Reference
 from supertrack.learn.features import DRIFT_SCALE, local, root_drift
 from supertrack.learn.losses import tracking_terms
 from supertrack.math.quat import quat_from_axis_angle
-from supertrack.sim.step import GymConfig, has_drifted, has_failed, with_world
+from supertrack.sim.step import GymConfig, has_drifted, has_failed, policy_ground, with_world
 from supertrack.sim.terrain import Ground, TerrainConfig, make_heights, with_terrain
 from supertrack.state import BodyState
 
@@ -67,10 +67,10 @@ def test_root_drift_of_a_worked_case():
                           atol=1e-6)
 
 
-def test_drift_terms_and_terminations_on_rough_ground_only():
+def test_drift_terms_and_terminations_on_rough_ground_or_with_the_drift_on_flat_ground():
     """tracking_terms on rough ground adds rpos (L1 of the roots' world offset, per component) and rrot; a root 1.2 m
     off or turned 100 degrees ends the episode on rough ground once it is 48 frames long, 0.8 m and 80 degrees do
-    not, and on flat ground none does."""
+    not, and so on flat ground with gym.drift_on_flat; on flat ground without it none does."""
     kin = _state([[0.0, 0.0, 0.9], [0.0, 0.0, 1.6]])
     sim = _state([[0.3, 0.0, 0.9], [0.3, 0.0, 1.6]])
     terms = tracking_terms(sim.map(lambda t: t[None]), kin.map(lambda t: t[None]), Ground.level())
@@ -86,6 +86,17 @@ def test_drift_terms_and_terminations_on_rough_ground_only():
     assert not has_drifted(s, k, torch.full((4,), 47), rough).any() and not has_drifted(s, k, old, flat).any()
     assert has_failed(s, k, 1, old, rough).tolist() == [True, False, True, False]
     assert not has_failed(s, k, 1, old, flat).any()
+    assert has_failed(s, k, 1, old, GymConfig(drift_on_flat=True)).tolist() == [True, False, True, False]
+
+
+def test_the_policys_ground_is_the_terrains_flat_grounds_with_the_drift_or_none():
+    """policy_ground: rough ground's heights; with gym.drift_on_flat, flat ground's (height 0 everywhere, so heights
+    stay world z); on flat ground without it none (no drift inputs)."""
+    assert policy_ground(GymConfig()) is None
+    level = policy_ground(GymConfig(drift_on_flat=True))
+    assert level is not None and float(level(torch.tensor([[3.0, -7.0], [0.1, 0.2]])).abs().max()) == 0.0
+    rough = policy_ground(GymConfig(terrain=ROUGH, drift_on_flat=True))
+    assert torch.equal(rough.heights, torch.tensor(make_heights(ROUGH)).float())
 
 
 def test_a_short_run_on_rough_ground_learns_and_sees_the_ground_it_runs_on(character: Character,
@@ -121,3 +132,23 @@ def test_a_short_run_on_rough_ground_learns_and_sees_the_ground_it_runs_on(chara
     assert run.config.gym.terrain.kind == "flat" and run.config.gym.terrain.seed == cfg.gym.terrain.seed
     assert float(run.models.policy.ground.heights.abs().max()) == 0.0
     assert float(run.models.world_model.ground.heights.abs().max()) == 0.0
+
+
+def test_a_short_run_with_the_drift_on_flat_ground_learns_the_drift_terms(character: Character, reference: Reference,
+                                                                          tmp_path: Path):
+    """gym.drift_on_flat: the policy takes the 9 drift inputs more and holds flat ground's heights (0), the world
+    model sees no ground (its heights are world z either way), and 30 iterations calibrate and log finite rpos and
+    rrot terms. (Whether the drift then falls is a learning result: a command's, not a test's.)"""
+    cfg = tiny_config()
+    cfg.gym.drift_on_flat = True
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    pol = tr.models.policy
+    assert pol.net[0].in_features == 2 * (16 * character.num_bodies + 3) + 9 and tr.models.world_model.ground is None
+    assert float(pol.ground.heights.abs().max()) == 0.0
+    try:
+        fill(tr)
+        rows = train(tr, 30)
+    finally:
+        close(tr)
+    assert {"rpos", "rrot"} <= set(tr.pol_weights.weights)
+    assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows for key in ("policy/rpos", "policy/rrot"))

@@ -11,6 +11,8 @@ import torch
 
 from supertrack.errors import SupertrackError
 from supertrack.math.quat import quat_from_axis_angle, quat_identity, quat_mul, quat_normalize
+from supertrack.sim.step import GymConfig
+from supertrack.sim.terrain import TerrainConfig
 from supertrack.state import BodyState
 from supertrack.viz.ghost import default_place, heading_between, on_character, placed
 from supertrack.viz.live import LiveCharacter
@@ -56,7 +58,8 @@ def test_the_ghost_on_the_character_is_moved_onto_its_root_and_heading():
 
 def test_the_ghost_on_the_character_keeps_the_pose_and_heights():
     """A rigid move on the ground: every distance between bodies and every body's height stay the mocap's, the
-    ghost's root is above the simulated root, and ``world`` leaves the mocap where it is."""
+    ghost's root is above the simulated root, and ``world`` leaves the mocap where it is. The default is the
+    character unless the policy tracks the mocap's place (rough ground, or the drift on flat ground)."""
     torch.manual_seed(1)
 
     def rand(*shape: int) -> torch.Tensor:
@@ -72,7 +75,9 @@ def test_the_ghost_on_the_character_keeps_the_pose_and_heights():
     assert placed(ref, sim, "world") is ref
     with pytest.raises(SupertrackError, match="ghost place 'beside'"):
         placed(ref, sim, "beside")
-    assert default_place("flat") == "character" and default_place("rough") == "world"
+    flat, rough = GymConfig(), GymConfig(terrain=TerrainConfig(kind="rough"))
+    assert default_place(flat) == "character" and default_place(rough) == "world"
+    assert default_place(GymConfig(drift_on_flat=True)) == "world"  # that policy tracks the mocap's place too
 
 
 def test_the_live_characters_ghost_is_where_its_place_says(untrained_run):
