@@ -96,7 +96,7 @@ def render_tracking(run: Run, out: str | Path, seconds: float = 10.0, clip: str 
     """The simulated character following ``clip`` (default: the first) from its second ``start_s`` (in
     the clip's own seconds, e.g. a stretch where `eval` says episodes end) with the reference as a
     translucent ghost, drawn at ``ghost`` (``character`` or ``world``, :mod:`supertrack.viz.ghost`;
-    default: on the character on flat ground, in the world on rough ground). A non-cyclic clip that
+    default: :func:`~supertrack.viz.ghost.default_place`). A non-cyclic clip that
     ends restarts from its first frame. ``.png`` gives a strip of the moments ``at`` (seconds, left to
     right in the order given; default four, evenly to ``seconds``); ``.mp4``/``.gif`` a video."""
     gym = run.config.gym
