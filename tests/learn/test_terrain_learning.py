@@ -99,6 +99,19 @@ def test_the_policys_ground_is_the_terrains_flat_grounds_with_the_drift_or_none(
     assert torch.equal(rough.heights, torch.tensor(make_heights(ROUGH)).float())
 
 
+def _train_with_drift_terms(tr, iterations: int) -> list[dict[str, float]]:
+    """Fill the buffer and train ``iterations`` steps; the drift terms must be calibrated, and logged finite and
+    above 0 at every step. The logged terms of each step."""
+    try:
+        fill(tr)
+        rows = train(tr, iterations)
+    finally:
+        close(tr)
+    assert {"rpos", "rrot"} <= set(tr.pol_weights.weights)
+    assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows for key in ("policy/rpos", "policy/rrot"))
+    return rows
+
+
 def test_a_short_run_on_rough_ground_learns_and_sees_the_ground_it_runs_on(character: Character,
                                                                          reference: Reference, tmp_path: Path):
     """The cpu preset shrunk, on 6 cm bumps: both networks hold the ground, the policy takes the 9 drift inputs more,
@@ -115,13 +128,7 @@ def test_a_short_run_on_rough_ground_learns_and_sees_the_ground_it_runs_on(chara
     heights = torch.tensor(make_heights(cfg.gym.terrain)).float()
     assert pol.ground is not None and torch.equal(pol.ground.heights, heights)
     assert pol.net[0].in_features == 2 * (16 * character.num_bodies + 3) + 9 and wm.ground is not None
-    try:
-        fill(tr)
-        rows = train(tr, 200)
-    finally:
-        close(tr)
-    assert {"rpos", "rrot"} <= set(tr.pol_weights.weights)
-    assert all(math.isfinite(r[key]) for r in rows for key in ("policy/rpos", "policy/rrot"))
+    rows = _train_with_drift_terms(tr, 200)
     for key in ("world_model/pos", "policy/lpos"):
         values = [r[key] for r in rows]
         first, last = statistics.mean(values[:20]), statistics.mean(values[-20:])
@@ -145,10 +152,4 @@ def test_a_short_run_with_the_drift_on_flat_ground_learns_the_drift_terms(charac
     pol = tr.models.policy
     assert pol.net[0].in_features == 2 * (16 * character.num_bodies + 3) + 9 and tr.models.world_model.ground is None
     assert float(pol.ground.heights.abs().max()) == 0.0
-    try:
-        fill(tr)
-        rows = train(tr, 30)
-    finally:
-        close(tr)
-    assert {"rpos", "rrot"} <= set(tr.pol_weights.weights)
-    assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows for key in ("policy/rpos", "policy/rrot"))
+    _train_with_drift_terms(tr, 30)
