@@ -46,7 +46,7 @@ class Run:
         self.config.gym = gym
         for net in (self.models.policy, self.models.world_model):
             if net is not None and getattr(net, "ground", None) is not None:
-                net.ground = Ground.of(gym.terrain) or Ground.level()
+                net.ground = Ground.seen(gym.terrain)
 
     def world_model(self):
         """The trained world model; a clear error for a PPO run."""

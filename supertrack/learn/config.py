@@ -160,8 +160,8 @@ def preset(name: str) -> TrainConfig:
         # (spinkick, 2 seeds), each against its own trained weights, lagging them before that; its
         # decay warmed up (min(0.995, (1+t)/(10+t))), which takes most of that lag out of the first
         # minutes (walk at 2.5 minutes, the average's episode length minus its own trained weights',
-        # median over runs: -0.48 without, 3 runs; +0.03 with, 6 runs) and is the same rule after
-        # 1,790 iterations.
+        # median over runs: -0.48 without, 3 runs; +0.03 with, 6 runs; not the same stretch of the day,
+        # so not an A/B) and is the same rule after 1,790 iterations.
         # README: "Presets" has the figures.
         return TrainConfig(
             preset="cpu",

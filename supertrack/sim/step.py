@@ -131,7 +131,7 @@ def sees_drift(cfg: GymConfig) -> bool:
 def policy_ground(cfg: GymConfig) -> Ground | None:
     """The ground the policy is built with: the terrain's on rough ground, flat ground's (height 0
     everywhere) with ``drift_on_flat``, none otherwise (heights are world z, no drift inputs)."""
-    return (Ground.of(cfg.terrain) or Ground.level()) if sees_drift(cfg) else None
+    return Ground.seen(cfg.terrain) if sees_drift(cfg) else None
 
 
 def has_drifted(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -> Tensor:

@@ -160,6 +160,12 @@ class Ground(nn.Module):
         return None if cfg.kind == "flat" else Ground(torch.tensor(make_heights(cfg)), cfg.cell)
 
     @staticmethod
+    def seen(cfg: TerrainConfig) -> Ground:
+        """The ground of ``cfg`` as a network that sees one takes it: the terrain's, or on flat ground
+        :meth:`level`'s."""
+        return Ground.of(cfg) or Ground.level()
+
+    @staticmethod
     def level() -> Ground:
         """Flat ground as a :class:`Ground` (height 0 everywhere): for networks trained on rough ground."""
         return Ground(torch.zeros(2, 2), 1.0)
