@@ -17,7 +17,7 @@ from supertrack.character.reference import Reference
 from supertrack.errors import SupertrackError
 from supertrack.learn import checkpoint
 from supertrack.learn.config import to_dict
-from supertrack.learn.features import fit_stats
+from supertrack.learn.features import DRIFT_FEATURES, fit_stats, root_drift
 from supertrack.math.targets import mask_hinges
 from supertrack.sim.step import GymConfig
 
@@ -87,6 +87,32 @@ def test_a_short_run_writes_a_run_folder_and_fits_the_value(character: Character
     state = checkpoint.load(tmp_path / checkpoint.CHECKPOINT)
     assert state["algorithm"] == "ppo" and state["iteration"] == 8
     assert set(state["reward_weights"]) == {"lpos", "lvel", "lrot", "lang", "hei", "up"}
+
+
+@pytest.mark.parametrize("setting", ["rough", "drift_on_flat"])
+def test_where_episodes_end_on_drift_the_actor_sees_the_drift(character: Character, reference: Reference,
+                                                              tmp_path: Path, setting: str):
+    """On rough ground, and on flat ground with gym.drift_on_flat, the gym ends episodes on the roots' drift
+    (§4.2): the actor sees it (and the heights above the ground) as SuperTrack's policy does, and the policy
+    of its checkpoint loads into the Policy that eval builds."""
+    cfg = tiny_config()
+    if setting == "rough":
+        cfg.gym.terrain.kind = "rough"
+    else:
+        cfg.gym.drift_on_flat = True
+    tr = PPOTrainer(cfg, character, reference, tmp_path, progress=lambda m: None)
+    try:
+        width = 2 * (16 * character.num_bodies + 3) + DRIFT_FEATURES
+        obs = tr.env.get_observations()["policy"]
+        assert obs.shape == (8, width) and tr.alg.actor.mlp[0].in_features == width
+        shard = tr.gym.shards[0]
+        drift = root_drift(shard.sim, shard.kin_next)
+        assert torch.allclose(obs[:, -DRIFT_FEATURES:], drift) and drift.abs().max() > 0  # K_next is a frame on
+        tr.run(iterations=1)
+    finally:
+        tr.gym.close()
+    st = checkpoint.load(tmp_path / checkpoint.CHECKPOINT)
+    build_policy(cfg, character, fit_stats(reference, character).state).load_state_dict(st["policy"])
 
 
 def test_resume_continues_without_recalibrating(character: Character, reference: Reference, tmp_path: Path):
