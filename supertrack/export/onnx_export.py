@@ -177,13 +177,10 @@ def export_run(run, out: str | Path, precision: str = "fp32", check_frames: int 
     if gym.targets != "offset":
         raise SupertrackError(f"{run.path}: export takes policies of offset targets; this run's are "
                               f"gym.targets={gym.targets} (the paper's comparison setting, §6)")
-    if gym.terrain.kind != "flat":
-        raise SupertrackError(f"{run.path}: export takes policies of flat ground; this run's sees the heights of "
-                              f"{gym.terrain.kind} ground and the roots' drift (§4.2), which the ONNX graph has no "
-                              "inputs for yet")
-    if sees_drift(gym):
-        raise SupertrackError(f"{run.path}: this run's policy sees the roots' drift on flat ground "
-                              "(gym.drift_on_flat, §4.2), which the ONNX graph has no inputs for yet")
+    if sees_drift(gym):  # rough ground, or gym.drift_on_flat
+        seen = (f"the heights of {gym.terrain.kind} ground and the roots' drift (§4.2)" if gym.terrain.kind != "flat"
+                else "the roots' drift on flat ground (§4.2, gym.drift_on_flat)")
+        raise SupertrackError(f"{run.path}: this run's policy sees {seen}, which the ONNX graph has no inputs for yet")
     out.parent.mkdir(parents=True, exist_ok=True)
     policy = run.models.policy.cpu().eval()
     write_policy(policy, char, out, precision, gym.target_velocity)

@@ -182,7 +182,7 @@ def test_unknown_precision_is_refused(character: Character, reference: Reference
 
 @pytest.mark.parametrize("setting, value, message", [
     ("targets", "absolute", "export takes policies of offset targets.*gym.targets=absolute"),
-    ("terrain", "rough", "export takes policies of flat ground.*rough ground and the roots' drift"),
+    ("terrain", "rough", "sees the heights of rough ground and the roots' drift"),
     ("drift_on_flat", True, "sees the roots' drift on flat ground.*gym.drift_on_flat")])
 def test_a_run_the_graph_has_no_inputs_or_outputs_for_is_refused(character: Character, reference: Reference,
                                                                  tmp_path: Path, setting: str, value, message: str):
