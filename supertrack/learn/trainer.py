@@ -405,9 +405,9 @@ class Trainer:
                                   "policy/window_grad_median": float(per_window.median())})
             if self.policy_ema is not None:
                 decay = ema_decay(c.ema, self.iteration, c.ema_warmup)
-                with torch.no_grad():
-                    for e, p in zip(self.policy_ema.parameters(), self.models.policy.parameters(), strict=True):
-                        e.lerp_(p.detach(), 1.0 - decay)
+                with torch.no_grad():  # one fused call over the tensors, as torch.optim.swa_utils' EMA does
+                    torch._foreach_lerp_(list(self.policy_ema.parameters()), list(self.models.policy.parameters()),
+                                         1.0 - decay)
         return self._record_terms("policy", terms, norm is not None)
 
     def diagnostics(self) -> dict[str, float]:
