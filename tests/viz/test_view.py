@@ -80,7 +80,7 @@ def _character_pixels(png: bytes) -> np.ndarray:
 def test_the_page_draws_the_character_and_it_moves(run: Run):
     """`view`'s page in headless Chromium: screenshots a second apart show the character (pixels of its colour),
     and they differ where it is (it moves: the policy is stepped live). The synthetic walk repeats every second,
-    so a third screenshot half a second later is compared with both: a pose a whole cycle on can look the same."""
+    and a pose a whole cycle on can look the same, so screenshots every 0.3 s over 1.8 s are compared, each pair."""
     from supertrack.viz.view import Viewer
 
     viewer = Viewer(LiveCharacter(run), host="127.0.0.1", port=free_port())
@@ -90,12 +90,12 @@ def test_the_page_draws_the_character_and_it_moves(run: Run):
         while first.sum() < 200 and time.monotonic() < deadline:  # the scene arrives over the websocket
             time.sleep(0.5)
             first = _character_pixels(page.screenshot())
-        time.sleep(1.0)
-        second = _character_pixels(page.screenshot())
-        time.sleep(0.5)
-        third = _character_pixels(page.screenshot())
-    assert first.sum() >= 200 and second.sum() >= 200, "the character is not drawn"
-    moved = max((first ^ second).sum(), (first ^ third).sum(), (second ^ third).sum())
+        shots = [first]
+        for _ in range(6):
+            time.sleep(0.3)
+            shots.append(_character_pixels(page.screenshot()))
+    assert min(int(s.sum()) for s in shots) >= 200, "the character is not drawn"
+    moved = max(int((a ^ b).sum()) for i, a in enumerate(shots) for b in shots[i + 1:])
     assert moved >= 50, f"the character did not move: {moved} pixels changed"
     assert viewer.steps > 30
 
