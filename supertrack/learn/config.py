@@ -46,6 +46,11 @@ class PolicyConfig:
     lr_boost: float = 1.0  # learning rate x this until the training curve first passes lr_boost_until
     lr_boost_until: float = 0.75  # normalised episode length (gym, with noise) that ends the boost
     lr_boost_ramp: int = 300  # iterations over which the boost ramps back to x1
+    # The learning rate x lr_late from lr_late_after_min minutes of the run's clock on (resumes included),
+    # reached linearly over lr_late_ramp_min minutes, then held (1: off). A lever for late swings of the curve.
+    lr_late: float = 1.0
+    lr_late_after_min: float = 15.0
+    lr_late_ramp_min: float = 5.0
     window_grad_cap: float = 0.0  # cap each window's state gradient at this x the batch median (0: off)
     survival_weight: float = 0.0  # weight of the soft survival term of the imagined rollout (0: off)
     ema: float = 0.0  # decay of an average of the policy's weights, used by eval and export (0: off)

@@ -110,6 +110,10 @@ def check_config(cfg: TrainConfig) -> None:
         raise SupertrackError("gym_inline=true needs gym_steps_per_iteration >= 1 (an inline gym cannot free-run)")
     if not 0.0 <= cfg.policy.ema < 1.0:
         raise SupertrackError(f"policy.ema={cfg.policy.ema}: 0 (off) or a decay in (0, 1)")
+    p = cfg.policy
+    if not (p.lr_late > 0.0 and p.lr_late_after_min >= 0.0 and p.lr_late_ramp_min >= 0.0):
+        raise SupertrackError(f"policy.lr_late={p.lr_late} must be above 0 (1: off), lr_late_after_min="
+                              f"{p.lr_late_after_min} and lr_late_ramp_min={p.lr_late_ramp_min} 0 or more")
     if cfg.init_parts not in INIT_PARTS:
         raise SupertrackError(f"init_parts={cfg.init_parts!r}: one of {list(INIT_PARTS)}")
     if cfg.freeze not in FREEZE:
@@ -356,6 +360,13 @@ class Trainer:
         return self._record_terms("world_model", terms, norm is not None)
 
     def policy_lr_factor(self) -> float:
+        """The policy's learning rate over ``policy.lr``: the boost's factor times the late one's
+        (:func:`late_lr_factor`, on the run's clock)."""
+        c = self.cfg.policy
+        late = late_lr_factor(self.seconds / 60.0, c.lr_late, c.lr_late_after_min, c.lr_late_ramp_min)
+        return self._boost_factor() * late
+
+    def _boost_factor(self) -> float:
         """``lr_boost`` until the training curve first passes ``lr_boost_until``, then back to 1
         over ``lr_boost_ramp`` iterations."""
         c = self.cfg.policy
@@ -514,6 +525,15 @@ class Trainer:
         self.log.write(row, budget, {
             "wm": {k: v for k, v in terms.items() if k.startswith("world_model/")},
             "pol": {k: v for k, v in terms.items() if k.startswith("policy/")}})
+
+
+def late_lr_factor(minutes: float, late: float, after_min: float, ramp_min: float) -> float:
+    """1 until ``after_min`` minutes, then a straight line to ``late`` over ``ramp_min`` minutes
+    (at once for 0), then ``late``."""
+    if late == 1.0 or minutes <= after_min:
+        return 1.0
+    done = 1.0 if ramp_min <= 0.0 else min(1.0, (minutes - after_min) / ramp_min)
+    return 1.0 + (late - 1.0) * done
 
 
 def ema_decay(ema: float, iteration: int, warmup: bool) -> float:

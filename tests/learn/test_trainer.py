@@ -19,7 +19,7 @@ from supertrack.learn import checkpoint
 from supertrack.learn.collector import Collector
 from supertrack.learn.config import TrainConfig, apply_overrides, load_yaml, preset
 from supertrack.learn.networks import NetConfig
-from supertrack.learn.trainer import Trainer, ema_decay
+from supertrack.learn.trainer import Trainer, ema_decay, late_lr_factor
 
 
 def tiny_config(seed: int = 0) -> TrainConfig:
@@ -447,6 +447,39 @@ def test_policy_learning_rate_boost_lasts_until_the_curve_passes_its_mark(charac
         close(tr)
 
 
+@pytest.mark.parametrize("minutes, factor", [(0.0, 1.0), (15.0, 1.0), (16.0, 0.86), (17.5, 0.65), (20.0, 0.3),
+                                             (90.0, 0.3)])
+def test_late_learning_rate_is_a_ramp_on_the_runs_clock(minutes: float, factor: float):
+    """x1 until lr_late_after_min (15), a straight line to lr_late (0.3) over lr_late_ramp_min (5), then held:
+    at 16 minutes 1 - 0.7 / 5 = 0.86, at 17.5 1 - 0.7 / 2 = 0.65."""
+    assert late_lr_factor(minutes, 0.3, 15.0, 5.0) == pytest.approx(factor)
+
+
+def test_late_learning_rate_without_a_ramp_and_off():
+    assert late_lr_factor(15.01, 0.5, 15.0, 0.0) == 0.5 and late_lr_factor(14.99, 0.5, 15.0, 0.0) == 1.0
+    assert late_lr_factor(100.0, 1.0, 0.0, 5.0) == 1.0
+
+
+def test_late_learning_rate_reaches_the_optimiser_and_multiplies_the_boost(character: Character,
+                                                                         reference: Reference, tmp_path: Path):
+    """The late factor reads the run's clock, resumed minutes included (seconds_before), and multiplies
+    lr_boost's factor; the optimiser gets lr x both at the next policy step."""
+    cfg = tiny_config()
+    cfg.policy.lr_boost, cfg.policy.lr_boost_until = 4.0, 2.0  # a mark the curve never passes: x4 throughout
+    cfg.policy.lr_late, cfg.policy.lr_late_after_min, cfg.policy.lr_late_ramp_min = 0.5, 1.0, 0.0
+    tr = make_trainer(character, reference, tmp_path, cfg=cfg)
+    try:
+        fill(tr)
+        train(tr, 1)
+        assert tr.pol_opt.param_groups[0]["lr"] == pytest.approx(4 * cfg.policy.lr)
+        tr.seconds_before = 61.0  # as if resumed from a run of 61 s
+        train(tr, 1)
+        assert tr.policy_lr_factor() == pytest.approx(2.0)
+        assert tr.pol_opt.param_groups[0]["lr"] == pytest.approx(2 * cfg.policy.lr)
+    finally:
+        close(tr)
+
+
 @pytest.mark.parametrize("ema, warmup, kept", [(0.5, False, 0.5), (0.995, True, 0.1)])
 def test_policy_weight_average_is_kept_saved_and_restored(character: Character, reference: Reference,
                                                           tmp_path: Path, ema: float, warmup: bool, kept: float):
@@ -633,7 +666,8 @@ def test_first_batch_loss_weights_and_bad_settings(character: Character, referen
         assert w.weights[key.split("/")[1]] * rows[0][key] == pytest.approx(1.0, rel=1e-5)
     assert tr.pol_weights.weights["lreg"] == pytest.approx(0.01 / 0.03)
     for key, value, match in (("loss_weights", "last", "loss_weights"), ("policy.optimizer", "sgd", "optimizer"),
-                              ("policy.ema", "1.5", "ema"),
+                              ("policy.ema", "1.5", "ema"), ("policy.lr_late", "0", r"policy.lr_late=0.0 must"),
+                              ("policy.lr_late_ramp_min", "-1", "lr_late_ramp_min=-1.0"),
                               ("world_model.predicts", "position", r"world_model.predicts='position': one of"),
                               ("gym.targets", "relative", r"gym.targets='relative': one of")):
         bad = tiny_config()
