@@ -377,8 +377,7 @@ class Trainer:
                 self.boost_ended_at = self.iteration
             else:
                 return c.lr_boost
-        done = (self.iteration - self.boost_ended_at) / max(1, c.lr_boost_ramp)
-        return 1.0 + (c.lr_boost - 1.0) * max(0.0, 1.0 - done)
+        return linear_ramp(self.iteration, self.boost_ended_at, c.lr_boost_ramp, c.lr_boost, 1.0)
 
     def policy_step(self) -> dict[str, float]:
         c = self.cfg.policy
@@ -527,13 +526,19 @@ class Trainer:
             "pol": {k: v for k, v in terms.items() if k.startswith("policy/")}})
 
 
+def linear_ramp(t: float, start: float, length: float, before: float, after: float) -> float:
+    """``before`` until ``start``, then a straight line to ``after`` over ``length`` (at once for 0),
+    then ``after``."""
+    if t <= start:
+        return before
+    done = 1.0 if length <= 0 else min(1.0, (t - start) / length)
+    return before + (after - before) * done
+
+
 def late_lr_factor(minutes: float, late: float, after_min: float, ramp_min: float) -> float:
     """1 until ``after_min`` minutes, then a straight line to ``late`` over ``ramp_min`` minutes
     (at once for 0), then ``late``."""
-    if late == 1.0 or minutes <= after_min:
-        return 1.0
-    done = 1.0 if ramp_min <= 0.0 else min(1.0, (minutes - after_min) / ramp_min)
-    return 1.0 + (late - 1.0) * done
+    return linear_ramp(minutes, after_min, ramp_min, 1.0, late)
 
 
 def ema_decay(ema: float, iteration: int, warmup: bool) -> float:
