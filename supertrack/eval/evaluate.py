@@ -11,9 +11,12 @@ new random reference frame and the episode's clock runs on; cyclic clips loop.
   curve's measure on 512-frame episodes.
 - ``pos_err_w_m``, ``pos_err_l_m``: mean distance between simulated and kinematic bodies, world and
   root-local, over every frame before a fall; ``rot_err_rad``: mean joint rotation error.
-- ``falls``: where in the motion each episode that ended did so, ``{"clip", "t_s"}`` (the clip and the
-  second of it the character was tracking), in clip order: :func:`fall_moments` groups them into
-  the moments of the data that fell the most episodes (what ``#seconds=`` could cut, say).
+- ``falls``: where in the motion each episode that ended did so, and why, ``{"clip", "t_s", "why"}``
+  (the clip, the second of it the character was tracking, and one of ``END_CAUSES``: it fell, its
+  root drifted from the reference's place or heading (rough ground, ``drift_on_flat``), or the
+  simulation diverged), in clip order:
+  :func:`fall_moments` groups them into the moments of the data that fell the most episodes (what
+  ``#seconds=`` could cut, say); ``ends``, how many ended by each cause.
 Each figure comes with a 95% interval over episodes (normal approximation).
 
 :func:`evaluate_per_clip` runs the same evaluation on each clip alone and averages the figures over
@@ -33,7 +36,7 @@ from supertrack.character.reference import Reference, joint_targets
 from supertrack.learn.features import local
 from supertrack.math.quat import quat_angle
 from supertrack.sim.shard import GymShard
-from supertrack.sim.step import GymConfig, Policy, for_watching, has_failed
+from supertrack.sim.step import END_CAUSES, GymConfig, Policy, failure_cause, for_watching
 from supertrack.state import BodyState
 
 SURVIVAL_TIMES_S = (5, 10, 30, 60)
@@ -64,7 +67,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     age = torch.zeros(n, dtype=torch.long)  # frames survived
     err_w, err_l, err_r, err_frames = (torch.zeros(n, dtype=torch.float64) for _ in range(4))
     curve = []
-    fell_clip, fell_t = [], []  # where each episode that ended was in its clip
+    fell_clip, fell_t, fell_why = [], [], []  # where each episode that ended was in its clip, and why
     head = character.head
     with torch.no_grad():
         for f in range(frames):
@@ -74,12 +77,14 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
             shard.control(policy)
             sim = shard.advance()
             age += alive.long()
-            fallen = has_failed(sim, kin_next, head, age, gym_cfg)
+            cause = failure_cause(sim, kin_next, head, age, gym_cfg)
+            fallen = cause > 0
             ok = alive & ~fallen
             down = alive & fallen
             if down.any():
                 fell_clip.append(shard.clip[down].clone())
                 fell_t.append(shard.t[down].clone())
+                fell_why.append(cause[down].clone())
             _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
             alive &= ~fallen
             curve.append(float(alive.float().mean()))
@@ -96,6 +101,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     per_r = err_r[has] / err_frames[has]
     total = err_frames.sum().clamp_min(1)
     survival = {f"{t}s": curve[int(t * fps) - 1] for t in SURVIVAL_TIMES_S if int(t * fps) <= len(curve)}
+    falls = where_fell(reference, fell_clip, fell_t, fell_why)
     return {
         "episodes": n,
         "seed": cfg.seed,
@@ -112,19 +118,30 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
         "mean_survival_s": round(float(age.float().mean()) / fps, 2),
         "survival_curve": [round(c, 4) for c in curve[:: max(1, int(fps) // 10)]],
         "survival_curve_dt_s": max(1, int(fps) // 10) / fps,
-        "falls": where_fell(reference, fell_clip, fell_t),
+        "falls": falls,
+        "ends": ends_by_cause(falls),
     }
 
 
-def where_fell(reference: Reference, clips: list[torch.Tensor], frames: list[torch.Tensor]) -> list[dict]:
-    """``{"clip": name, "t_s": second of the clip}`` for each ``(clip, frame)`` of the falls (``clips``,
-    ``frames``: chunks of ``[k]`` each), a cyclic clip's frame taken within its loop
+def where_fell(reference: Reference, clips: list[torch.Tensor], frames: list[torch.Tensor],
+               causes: list[torch.Tensor]) -> list[dict]:
+    """``{"clip": name, "t_s": second of the clip, "why": cause}`` for each ``(clip, frame, cause)`` of the
+    ended episodes (``clips``, ``frames``, ``causes``: chunks of ``[k]`` each; a cause is
+    :func:`~supertrack.sim.step.failure_cause`'s code), a cyclic clip's frame taken within its loop
     (``Reference.clip_frame``); sorted by clip order, then time."""
     if not clips:
         return []
     clip = torch.cat(clips)
-    rows = sorted(zip(clip.tolist(), reference.clip_frame(clip, torch.cat(frames)).tolist(), strict=True))
-    return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2)} for c, f in rows]
+    rows = sorted(zip(clip.tolist(), reference.clip_frame(clip, torch.cat(frames)).tolist(), torch.cat(causes).tolist(),
+                      strict=True))
+    return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2), "why": END_CAUSES[w - 1]}
+            for c, f, w in rows]
+
+
+def ends_by_cause(falls: list[dict]) -> dict[str, int]:
+    """How many of ``falls`` (:func:`where_fell`'s) ended by each of ``END_CAUSES``, every cause named."""
+    counts = Counter(f["why"] for f in falls)
+    return {why: counts[why] for why in END_CAUSES}
 
 
 def fall_moments(falls: list[dict], bin_s: float = 5.0) -> list[dict]:
@@ -148,7 +165,8 @@ def falls_line(falls: list[dict], episodes: int, top: int = 4, bin_s: float = 5.
     rows = fall_moments(falls, bin_s)
     parts = [(f"{r['clip']} " if named else "") + f"{r['from_s']:g}-{r['to_s']:g} s: {r['falls']}" for r in rows[:top]]
     rest = sum(r["falls"] for r in rows[top:])
-    return (f"{len(falls)} of {episodes} episodes ended; most at " + ", ".join(parts)
+    why = ", ".join(f"{k} {n}" for k, n in ends_by_cause(falls).items() if n)
+    return (f"{len(falls)} of {episodes} episodes ended ({why}); most at " + ", ".join(parts)
             + (f"; {rest} elsewhere" if rest else ""))
 
 

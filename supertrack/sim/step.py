@@ -151,11 +151,24 @@ def has_diverged(sim_pos: Tensor) -> Tensor:
     return ~torch.isfinite(sim_pos).all(-1).all(-1)
 
 
+END_CAUSES = ("fell", "drifted", "diverged")  # failure_cause's codes 1, 2, 3 (0: the episode goes on)
+
+
+def failure_cause(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
+    """Why each episode ends by the evaluation's rule (the gym's): 0 where it goes on, else 1 + the
+    index in :data:`END_CAUSES` of the first that holds: fallen (against the reference it tracked,
+    ``kin_next [N, B]``), drifted (rough ground, or ``drift_on_flat``) or diverged. ``-> [N]`` long."""
+    hits = (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg), has_drifted(sim, kin_next, length, cfg),
+            has_diverged(sim.pos))
+    cause = torch.zeros(length.shape, dtype=torch.long, device=length.device)
+    for code in range(len(hits), 0, -1):  # the last first, so that the first that holds is written last
+        cause = torch.where(hits[code - 1], code, cause)
+    return cause
+
+
 def has_failed(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
-    """The evaluation's end of an episode, as the gym's: fallen (against the reference it tracked,
-    ``kin_next [N, B]``), drifted (rough ground) or diverged. ``-> [N]``."""
-    return (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg)
-            | has_drifted(sim, kin_next, length, cfg) | has_diverged(sim.pos))
+    """The evaluation's end of an episode, as the gym's (:func:`failure_cause`, any cause). ``-> [N]``."""
+    return failure_cause(sim, kin_next, head, length, cfg) > 0
 
 
 def start_end(clip_len: Tensor, cyclic: Tensor) -> Tensor:

@@ -20,7 +20,7 @@ from supertrack.character.reference import Reference
 from supertrack.learn.features import DRIFT_SCALE, local, root_drift
 from supertrack.learn.losses import tracking_terms
 from supertrack.math.quat import quat_from_axis_angle
-from supertrack.sim.step import GymConfig, has_drifted, has_failed, policy_ground, with_world
+from supertrack.sim.step import END_CAUSES, GymConfig, failure_cause, has_drifted, has_failed, policy_ground, with_world
 from supertrack.sim.terrain import Ground, TerrainConfig, make_heights, with_terrain
 from supertrack.state import BodyState
 
@@ -87,6 +87,13 @@ def test_drift_terms_and_terminations_on_rough_ground_or_with_the_drift_on_flat_
     assert has_failed(s, k, 1, old, rough).tolist() == [True, False, True, False]
     assert not has_failed(s, k, 1, old, flat).any()
     assert has_failed(s, k, 1, old, GymConfig(drift_on_flat=True)).tolist() == [True, False, True, False]
+    # the cause: 2 (drifted) for the root 1.2 m off and the one turned 100 degrees; a root also 0.5 m below its
+    # reference's is 1 (fell: the first cause), and a non-finite one 3 (diverged)
+    assert failure_cause(s, k, 1, old, rough).tolist() == [2, 0, 2, 0]
+    s.pos[0, :, 2] -= 0.5
+    s.pos[1, 0, 0] = float("nan")
+    assert failure_cause(s, k, 1, old, rough).tolist() == [1, 3, 2, 0]
+    assert END_CAUSES == ("fell", "drifted", "diverged")
 
 
 def test_the_policys_ground_is_the_terrains_flat_grounds_with_the_drift_or_none():
