@@ -77,16 +77,14 @@ def test_falls_say_where_in_the_clip_each_episode_ended(character: Character, re
     assert r["ends"] == {"fell": 4, "drifted": 0, "diverged": 0}
 
 
-def test_an_episode_that_drifts_ends_as_drifted_and_one_that_also_falls_as_fallen(character: Character,
-                                                                                  reference: Reference):
-    """With the drift counted (gym.drift_on_flat) and gym.drift_m of 1 mm, the zero policy's characters, standing
-    at 48 frames, end as drifted; the collapsing policy's, down and drifted at once, as fallen (the first cause)."""
-    cfg = GymConfig(drift_on_flat=True, drift_m=1e-3)
+def test_an_episode_that_drifts_ends_as_drifted(character: Character, reference: Reference):
+    """With the drift counted (gym.drift_on_flat), gym.drift_m of 1 mm and no fall possible (gym.fall_height 100 m),
+    the zero policy's characters end as drifted once the drift counts (48 frames). (Which cause wins when several
+    hold: test_terrain_learning's worked case of failure_cause.)"""
+    cfg = GymConfig(drift_on_flat=True, drift_m=1e-3, fall_height=100.0)
     stood = evaluate(character, reference, zero_policy, cfg, EvalConfig(episodes=4, max_seconds=2.0))
     assert stood["ends"] == {"fell": 0, "drifted": 4, "diverged": 0}
     assert [f["why"] for f in stood["falls"]] == ["drifted"] * 4
-    down = evaluate(character, reference, huge_offsets, cfg, EvalConfig(episodes=4, max_seconds=2.0))
-    assert down["ends"] == {"fell": 4, "drifted": 0, "diverged": 0}
 
 
 def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(character: Character):
