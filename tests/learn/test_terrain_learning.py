@@ -87,8 +87,8 @@ def test_drift_terms_and_terminations_on_rough_ground_or_with_the_drift_on_flat_
     assert has_failed(s, k, 1, old, rough).tolist() == [True, False, True, False]
     assert not has_failed(s, k, 1, old, flat).any()
     assert has_failed(s, k, 1, old, GymConfig(drift_on_flat=True)).tolist() == [True, False, True, False]
-    # the cause: 2 (drifted) for the root 1.2 m off and the one turned 100 degrees; a root also 0.5 m below its
-    # reference's is 1 (fell: the first cause), and a non-finite one 3 (diverged)
+    # the cause: 2 (drifted) for the root 1.2 m off and the one turned 100 degrees; the first of them also 0.5 m
+    # lower (its head off the reference's by more than 0.25 m) is 1 (fell: the first cause); a non-finite one 3
     assert failure_cause(s, k, 1, old, rough).tolist() == [2, 0, 2, 0]
     s.pos[0, :, 2] -= 0.5
     s.pos[1, 0, 0] = float("nan")
