@@ -14,9 +14,9 @@ new random reference frame and the episode's clock runs on; cyclic clips loop.
 - ``falls``: where in the motion each episode that ended did so, and why, ``{"clip", "t_s", "why"}``
   (the clip, the second of it the character was tracking, and one of ``END_CAUSES``: it fell, its
   root drifted from the reference's place or heading (rough ground, ``drift_on_flat``), or the
-  simulation diverged), in clip order:
-  :func:`fall_moments` groups them into the moments of the data that fell the most episodes (what
-  ``#seconds=`` could cut, say); ``ends``, how many ended by each cause.
+  simulation diverged), in clip order: :func:`fall_moments` groups them into the moments of the
+  data that fell the most episodes (what ``#seconds=`` could cut, say); ``ends``, how many ended by
+  each cause.
 Each figure comes with a 95% interval over episodes (normal approximation).
 
 :func:`evaluate_per_clip` runs the same evaluation on each clip alone and averages the figures over

@@ -9,8 +9,9 @@ Per control step (METHOD.md §4):
    frame's record row (S_t, K_t, T_t);
 2. MuJoCo steps the physics (``substeps`` at 240 Hz);
 3. :meth:`StepMaths.advance`: the new state S_{t+1} from ``qpos``/``qvel``, the reference at
-   ``t + 1`` for the next step, and the episode ends (:func:`has_fallen`, on rough ground
-   :func:`has_drifted`, :func:`has_diverged`, the clip's end, the length cap);
+   ``t + 1`` for the next step, and the episode ends (:func:`failure_cause`, the evaluation's rule:
+   :func:`has_fallen`, on rough ground :func:`has_drifted`, :func:`has_diverged`; the clip's end, the
+   length cap);
 4. :meth:`StepMaths.place`: for the characters that restart, a reference pose lifted clear of the
    floor, as MuJoCo state and as body states.
 """
@@ -292,11 +293,11 @@ class StepMaths:
         cfg, ref = self.cfg, self.ref
         sim = self._read(qpos, qvel)
         head = self.kin.character.head
-        fallen = has_fallen(sim.pos, tracked.pos[:, head, 2], head, length, cfg) | has_drifted(sim, tracked, length,
-                                                                                               cfg)
+        cause = failure_cause(sim, tracked, head, length, cfg)  # the evaluation's rule
+        fallen = (cause == 1) | (cause == 2)  # fell or drifted (END_CAUSES' first two)
+        failed = cause > 0
         clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
         capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fallen)
-        failed = fallen | has_diverged(sim.pos)
         timed_out = (clip_end | capped) & ~failed
         return Advanced(sim, self.on_ground(ref.lookup(clip, t + 1)), Ends(failed | timed_out, fallen, failed,
                                                                           timed_out))
