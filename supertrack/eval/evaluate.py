@@ -13,7 +13,8 @@ new random reference frame and the episode's clock runs on; cyclic clips loop.
   root-local, over every frame before a fall; ``rot_err_rad``: mean joint rotation error.
 - ``falls``: where in the motion each episode that ended did so, and why, ``{"clip", "t_s", "why"}``
   (the clip, the second of it the character was tracking, and one of ``END_CAUSES``: it fell, its
-  root drifted from the reference's place or heading (rough ground, ``drift_on_flat``), or the
+  root strayed from the reference's place (``gym.drift_m``) or turned from its heading
+  (``gym.drift_rad``; the two drift ends count on rough ground and with ``drift_on_flat``), or the
   simulation diverged), in clip order: :func:`fall_moments` groups them into the moments of the
   data that fell the most episodes (what ``#seconds=`` could cut, say); ``ends``, how many ended by
   each cause.

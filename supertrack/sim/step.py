@@ -10,7 +10,7 @@ Per control step (METHOD.md §4):
 2. MuJoCo steps the physics (``substeps`` at 240 Hz);
 3. :meth:`StepMaths.advance`: the new state S_{t+1} from ``qpos``/``qvel``, the reference at
    ``t + 1`` for the next step, and the episode ends (:func:`failure_cause`, the evaluation's rule:
-   :func:`has_fallen`, on rough ground :func:`has_drifted`, :func:`has_diverged`; the clip's end, the
+   :func:`has_fallen`, on rough ground :func:`drift_hits`, :func:`has_diverged`; the clip's end, the
    length cap);
 4. :meth:`StepMaths.place`: for the characters that restart, a reference pose lifted clear of the
    floor, as MuJoCo state and as body states.
@@ -135,16 +135,18 @@ def policy_ground(cfg: GymConfig) -> Ground | None:
     return Ground.seen(cfg.terrain) if sees_drift(cfg) else None
 
 
-def has_drifted(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -> Tensor:
-    """Where the drift counts (:func:`sees_drift`), the simulated root more than ``cfg.drift_m`` from
-    the tracked reference's, or turned more than ``cfg.drift_rad`` from it, once the episode is
-    ``cfg.min_frames`` long (on rough ground the reference's ground is then no longer the character's);
-    never otherwise. ``sim``, ``ref``: ``[N, B]`` -> ``[N]``."""
+def drift_hits(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -> tuple[Tensor, Tensor]:
+    """Where the drift counts (:func:`sees_drift`), ``(strayed, turned)``: the simulated root more than
+    ``cfg.drift_m`` from the tracked reference's, and turned more than ``cfg.drift_rad`` from it, once the
+    episode is ``cfg.min_frames`` long (on rough ground the reference's ground is then no longer the
+    character's); never otherwise. ``sim``, ``ref``: ``[N, B]`` -> two ``[N]``."""
     if not sees_drift(cfg):
-        return torch.zeros(sim.pos.shape[0], dtype=torch.bool, device=sim.pos.device)
-    far = (sim.pos[:, 0] - ref.pos[:, 0]).norm(dim=-1) > cfg.drift_m
+        never = torch.zeros(sim.pos.shape[0], dtype=torch.bool, device=sim.pos.device)
+        return never, never
+    old = length >= cfg.min_frames
+    strayed = (sim.pos[:, 0] - ref.pos[:, 0]).norm(dim=-1) > cfg.drift_m
     turned = quat_angle(sim.rot[:, 0], ref.rot[:, 0]) > cfg.drift_rad
-    return (far | turned) & (length >= cfg.min_frames)
+    return strayed & old, turned & old
 
 
 def has_diverged(sim_pos: Tensor) -> Tensor:
@@ -152,14 +154,16 @@ def has_diverged(sim_pos: Tensor) -> Tensor:
     return ~torch.isfinite(sim_pos).all(-1).all(-1)
 
 
-END_CAUSES = ("fell", "drifted", "diverged")  # failure_cause's codes 1, 2, 3 (0: the episode goes on)
+END_CAUSES = ("fell", "strayed", "turned", "diverged")  # failure_cause's codes 1 to 4 (0: the episode goes on)
+DIVERGED = 1 + END_CAUSES.index("diverged")  # the one cause that is not the character's (a NaN, not a fall)
 
 
 def failure_cause(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
     """Why each episode ends by the evaluation's rule (the gym's): 0 where it goes on, else 1 + the
     index in :data:`END_CAUSES` of the first that holds: fallen (against the reference it tracked,
-    ``kin_next [N, B]``), drifted (rough ground, or ``drift_on_flat``) or diverged. ``-> [N]`` long."""
-    hits = (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg), has_drifted(sim, kin_next, length, cfg),
+    ``kin_next [N, B]``), strayed off the reference's place or turned off its heading (:func:`drift_hits`:
+    rough ground, or ``drift_on_flat``), or diverged. ``-> [N]`` long."""
+    hits = (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg), *drift_hits(sim, kin_next, length, cfg),
             has_diverged(sim.pos))
     cause = torch.zeros(length.shape, dtype=torch.long, device=length.device)
     for code in range(len(hits), 0, -1):  # the last first, so that the first that holds is written last
@@ -294,8 +298,8 @@ class StepMaths:
         sim = self._read(qpos, qvel)
         head = self.kin.character.head
         cause = failure_cause(sim, tracked, head, length, cfg)  # the evaluation's rule
-        fallen = (cause == 1) | (cause == 2)  # fell or drifted (END_CAUSES' first two)
         failed = cause > 0
+        fallen = failed & (cause != DIVERGED)  # fell, strayed or turned: the character's own end
         clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
         capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fallen)
         timed_out = (clip_end | capped) & ~failed

@@ -74,17 +74,20 @@ def test_falls_say_where_in_the_clip_each_episode_ended(character: Character, re
     assert all(f["clip"] == "synthetic" and 0.0 <= f["t_s"] < 120 / 60 for f in falls)
     assert [f["t_s"] for f in falls] == sorted(f["t_s"] for f in falls)
     assert all(set(f) == {"clip", "t_s", "why"} and f["why"] == "fell" for f in falls)
-    assert r["ends"] == {"fell": 4, "drifted": 0, "diverged": 0}
+    assert r["ends"] == {"fell": 4, "strayed": 0, "turned": 0, "diverged": 0}
 
 
-def test_an_episode_that_drifts_ends_as_drifted(character: Character, reference: Reference):
-    """With the drift counted (gym.drift_on_flat), gym.drift_m of 1 mm and no fall possible (gym.fall_height 100 m),
-    the zero policy's characters end as drifted once the drift counts (48 frames). (Which cause wins when several
-    hold: test_terrain_learning's worked case of failure_cause.)"""
-    cfg = GymConfig(drift_on_flat=True, drift_m=1e-3, fall_height=100.0)
-    stood = evaluate(character, reference, zero_policy, cfg, EvalConfig(episodes=4, max_seconds=2.0))
-    assert stood["ends"] == {"fell": 0, "drifted": 4, "diverged": 0}
-    assert [f["why"] for f in stood["falls"]] == ["drifted"] * 4
+def test_an_episode_that_drifts_ends_as_strayed_or_turned(character: Character, reference: Reference):
+    """With the drift counted (gym.drift_on_flat) and no fall possible (gym.fall_height 100 m), the zero policy's
+    characters end once the drift counts (48 frames): as strayed with gym.drift_m of 1 mm, as turned with
+    gym.drift_rad of 1e-6 rad and the place's bound out of reach. (Which cause wins when several hold:
+    test_terrain_learning's worked case of failure_cause.)"""
+    run = EvalConfig(episodes=4, max_seconds=2.0)
+    for why, bounds in (("strayed", {"drift_m": 1e-3}), ("turned", {"drift_m": 1e3, "drift_rad": 1e-6})):
+        cfg = GymConfig(drift_on_flat=True, fall_height=100.0, **bounds)
+        ended = evaluate(character, reference, zero_policy, cfg, run)
+        assert ended["ends"] == {"fell": 0, "strayed": 0, "turned": 0, "diverged": 0} | {why: 4}
+        assert [f["why"] for f in ended["falls"]] == [why] * 4
 
 
 def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(character: Character):
@@ -98,9 +101,9 @@ def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(char
     ref = build_reference([synthetic_clip(120), synthetic_clip(90, cyclic=True)], character)
     ref.names = ["once", "loop"]
     got = where_fell(ref, [torch.tensor([1, 0]), torch.tensor([0])], [torch.tensor([200, 30]), torch.tensor([500])],
-                     [torch.tensor([3, 1]), torch.tensor([2])])
+                     [torch.tensor([4, 1]), torch.tensor([3])])
     assert got == [{"clip": "once", "t_s": 0.5, "why": "fell"}, {"clip": "once", "t_s": round(119 / 60, 2),
-                                                                 "why": "drifted"},
+                                                                 "why": "turned"},
                    {"clip": "loop", "t_s": round(22 / 60, 2), "why": "diverged"}]
     assert where_fell(ref, [], [], []) == []
 
@@ -108,7 +111,7 @@ def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(char
 def test_fall_moments_count_the_falls_in_stretches_of_each_clip_most_first():
     """Worked case, 5-s stretches: a at 1, 2 and 4 s (three in 0-5 s) and 12 s; b at 3 and 4.9 s and 5.0 s."""
     falls = ([{"clip": "a", "t_s": t, "why": "fell"} for t in (1.0, 2.0, 4.0, 12.0)]
-             + [{"clip": "b", "t_s": t, "why": w} for t, w in ((3.0, "fell"), (4.9, "drifted"), (5.0, "fell"))])
+             + [{"clip": "b", "t_s": t, "why": w} for t, w in ((3.0, "fell"), (4.9, "strayed"), (5.0, "fell"))])
     assert fall_moments(falls) == [
         {"clip": "a", "from_s": 0.0, "to_s": 5.0, "falls": 3},
         {"clip": "b", "from_s": 0.0, "to_s": 5.0, "falls": 2},
@@ -119,7 +122,7 @@ def test_fall_moments_count_the_falls_in_stretches_of_each_clip_most_first():
     assert fall_moments([]) == []
     with pytest.raises(ValueError, match="bin_s"):
         fall_moments(falls, bin_s=0.0)
-    assert falls_line(falls, 10, top=2) == ("7 of 10 episodes ended (fell 6, drifted 1); most at a 0-5 s: 3, "
+    assert falls_line(falls, 10, top=2) == ("7 of 10 episodes ended (fell 6, strayed 1); most at a 0-5 s: 3, "
                                             "b 0-5 s: 2; 2 elsewhere")
     assert falls_line([], 10) == "no episode of 10 ended"
     assert falls_line(falls[:4], 4, named=False) == "4 of 4 episodes ended (fell 4); most at 0-5 s: 3, 10-15 s: 1"

@@ -20,7 +20,7 @@ from supertrack.character.reference import Reference
 from supertrack.learn.features import DRIFT_SCALE, local, root_drift
 from supertrack.learn.losses import tracking_terms
 from supertrack.math.quat import quat_from_axis_angle
-from supertrack.sim.step import END_CAUSES, GymConfig, failure_cause, has_drifted, has_failed, policy_ground, with_world
+from supertrack.sim.step import END_CAUSES, GymConfig, drift_hits, failure_cause, has_failed, policy_ground, with_world
 from supertrack.sim.terrain import Ground, TerrainConfig, make_heights, with_terrain
 from supertrack.state import BodyState
 
@@ -82,18 +82,24 @@ def test_drift_terms_and_terminations_on_rough_ground_or_with_the_drift_on_flat_
                          _state([[0, 0, 0.9], [0, 0, 1.6]], yaw=math.radians(100)),
                          _state([[0, 0, 0.9], [0, 0, 1.6]], yaw=math.radians(80))], dim=0)
     old = torch.full((4,), 48)
-    assert has_drifted(s, k, old, rough).tolist() == [True, False, True, False]
-    assert not has_drifted(s, k, torch.full((4,), 47), rough).any() and not has_drifted(s, k, old, flat).any()
+    strayed, turned = drift_hits(s, k, old, rough)
+    assert strayed.tolist() == [True, False, False, False] and turned.tolist() == [False, False, True, False]
+    assert not torch.cat(drift_hits(s, k, torch.full((4,), 47), rough)).any()
+    assert not torch.cat(drift_hits(s, k, old, flat)).any()
     assert has_failed(s, k, 1, old, rough).tolist() == [True, False, True, False]
     assert not has_failed(s, k, 1, old, flat).any()
     assert has_failed(s, k, 1, old, GymConfig(drift_on_flat=True)).tolist() == [True, False, True, False]
-    # the cause: 2 (drifted) for the root 1.2 m off and the one turned 100 degrees; the first of them also 0.5 m
-    # lower (its head off the reference's by more than 0.25 m) is 1 (fell: the first cause); a non-finite one 3
-    assert failure_cause(s, k, 1, old, rough).tolist() == [2, 0, 2, 0]
+    # the cause (1 + its index in END_CAUSES): strayed for the root 1.2 m off, turned for the one turned 100
+    # degrees; then the first, also 0.5 m lower (its head off the reference's by more than 0.25 m), fell; a
+    # non-finite one diverged; the last, moved 1.2 m and turned 100 degrees, strayed (the first cause that holds)
+    code = {why: 1 + i for i, why in enumerate(END_CAUSES)}
+    assert failure_cause(s, k, 1, old, rough).tolist() == [code["strayed"], 0, code["turned"], 0]
     s.pos[0, :, 2] -= 0.5
     s.pos[1, 0, 0] = float("nan")
-    assert failure_cause(s, k, 1, old, rough).tolist() == [1, 3, 2, 0]
-    assert END_CAUSES == ("fell", "drifted", "diverged")
+    s.pos[3, :, 0] += 1.2
+    s.rot[3] = s.rot[2]
+    assert failure_cause(s, k, 1, old, rough).tolist() == [code["fell"], code["diverged"], code["turned"],
+                                                            code["strayed"]]
 
 
 def test_the_policys_ground_is_the_terrains_flat_grounds_with_the_drift_or_none():
