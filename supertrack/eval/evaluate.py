@@ -11,11 +11,14 @@ new random reference frame and the episode's clock runs on; cyclic clips loop.
   curve's measure on 512-frame episodes.
 - ``pos_err_w_m``, ``pos_err_l_m``: mean distance between simulated and kinematic bodies, world and
   root-local, over every frame before a fall; ``rot_err_rad``: mean joint rotation error.
-- ``falls``: where in the motion each episode that ended did so, and why, ``{"clip", "t_s", "why"}``
+- ``falls``: where in the motion each episode that ended did so, and why,
+  ``{"clip", "t_s", "why", "off_m", "off_deg"}``
   (the clip, the second of it the character was tracking, and one of ``END_CAUSES``: it fell, its
   root strayed from the reference's place (``gym.drift_m``) or turned from its heading
   (``gym.drift_rad``; the two drift ends count on rough ground and with ``drift_on_flat``), or the
-  simulation diverged), in clip order: :func:`fall_moments` groups them into the moments of the
+  simulation diverged), and how far its root then was from the reference's place (m) and heading
+  (degrees; on flat ground, where the drift ends none, a fall's tells whether it came after the
+  character had wandered), in clip order: :func:`fall_moments` groups them into the moments of the
   data that fell the most episodes (what ``#seconds=`` could cut, say); ``ends``, how many ended by
   each cause.
 Each figure comes with a 95% interval over episodes (normal approximation).
@@ -37,7 +40,7 @@ from supertrack.character.reference import Reference, joint_targets
 from supertrack.learn.features import local
 from supertrack.math.quat import quat_angle
 from supertrack.sim.shard import GymShard
-from supertrack.sim.step import END_CAUSES, GymConfig, Policy, failure_cause, for_watching
+from supertrack.sim.step import END_CAUSES, GymConfig, Policy, failure_cause, for_watching, root_offset
 from supertrack.state import BodyState
 
 SURVIVAL_TIMES_S = (5, 10, 30, 60)
@@ -68,7 +71,8 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     age = torch.zeros(n, dtype=torch.long)  # frames survived
     err_w, err_l, err_r, err_frames = (torch.zeros(n, dtype=torch.float64) for _ in range(4))
     curve = []
-    fell_clip, fell_t, fell_why = [], [], []  # where each episode that ended was in its clip, and why
+    # where each episode that ended was in its clip, why, and how far its root was off the reference's
+    fell_clip, fell_t, fell_why, fell_off = [], [], [], []
     head = character.head
     with torch.no_grad():
         for f in range(frames):
@@ -86,6 +90,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
                 fell_clip.append(shard.clip[down].clone())
                 fell_t.append(shard.t[down].clone())
                 fell_why.append(cause[down].clone())
+                fell_off.append(torch.stack(root_offset(sim, kin_next), dim=-1)[down])
             _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
             alive &= ~fallen
             curve.append(float(alive.float().mean()))
@@ -102,7 +107,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     per_r = err_r[has] / err_frames[has]
     total = err_frames.sum().clamp_min(1)
     survival = {f"{t}s": curve[int(t * fps) - 1] for t in SURVIVAL_TIMES_S if int(t * fps) <= len(curve)}
-    falls = where_fell(reference, fell_clip, fell_t, fell_why)
+    falls = where_fell(reference, fell_clip, fell_t, fell_why, fell_off)
     return {
         "episodes": n,
         "seed": cfg.seed,
@@ -125,18 +130,25 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
 
 
 def where_fell(reference: Reference, clips: list[torch.Tensor], frames: list[torch.Tensor],
-               causes: list[torch.Tensor]) -> list[dict]:
-    """``{"clip": name, "t_s": second of the clip, "why": cause}`` for each ``(clip, frame, cause)`` of the
-    ended episodes (``clips``, ``frames``, ``causes``: chunks of ``[k]`` each; a cause is
-    :func:`~supertrack.sim.step.failure_cause`'s code), a cyclic clip's frame taken within its loop
-    (``Reference.clip_frame``); sorted by clip order, then time."""
+               causes: list[torch.Tensor], offsets: list[torch.Tensor]) -> list[dict]:
+    """``{"clip": name, "t_s": second of the clip, "why": cause, "off_m", "off_deg"}`` for each
+    ``(clip, frame, cause, offset)`` of the ended episodes (``clips``, ``frames``, ``causes``: chunks of
+    ``[k]`` each; a cause is :func:`~supertrack.sim.step.failure_cause`'s code; an offset ``[k, 2]`` is
+    :func:`~supertrack.sim.step.root_offset`'s metres and radians as the episode ended), a cyclic clip's
+    frame taken within its loop (``Reference.clip_frame``); sorted by clip order, then time."""
     if not clips:
         return []
     clip = torch.cat(clips)
+    off = torch.cat(offsets)
     rows = sorted(zip(clip.tolist(), reference.clip_frame(clip, torch.cat(frames)).tolist(), torch.cat(causes).tolist(),
-                      strict=True))
-    return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2), "why": END_CAUSES[w - 1]}
-            for c, f, w in rows]
+                      off[:, 0].tolist(), torch.rad2deg(off[:, 1]).tolist(), strict=True))
+    return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2), "why": END_CAUSES[w - 1],
+             "off_m": _finite(m, 3), "off_deg": _finite(d, 0)} for c, f, w, m, d in rows]
+
+
+def _finite(x: float, digits: int) -> float | None:
+    """``x`` rounded, or None where it is not finite (a diverged episode's offset)."""
+    return round(x, digits) if math.isfinite(x) else None
 
 
 def ends_by_cause(falls: list[dict]) -> dict[str, int]:

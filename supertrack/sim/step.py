@@ -135,6 +135,12 @@ def policy_ground(cfg: GymConfig) -> Ground | None:
     return Ground.seen(cfg.terrain) if sees_drift(cfg) else None
 
 
+def root_offset(sim: BodyState, ref: BodyState) -> tuple[Tensor, Tensor]:
+    """How far the simulated root is from the reference's: the metres between them, and the angle of the
+    rotation from one to the other (radians). ``sim``, ``ref``: ``[N, B]`` -> two ``[N]``."""
+    return (sim.pos[:, 0] - ref.pos[:, 0]).norm(dim=-1), quat_angle(sim.rot[:, 0], ref.rot[:, 0])
+
+
 def drift_hits(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -> tuple[Tensor, Tensor]:
     """Where the drift counts (:func:`sees_drift`), ``(strayed, turned)``: the simulated root more than
     ``cfg.drift_m`` from the tracked reference's, and turned more than ``cfg.drift_rad`` from it, once the
@@ -144,9 +150,8 @@ def drift_hits(sim: BodyState, ref: BodyState, length: Tensor, cfg: GymConfig) -
         never = torch.zeros(sim.pos.shape[0], dtype=torch.bool, device=sim.pos.device)
         return never, never
     old = length >= cfg.min_frames
-    strayed = (sim.pos[:, 0] - ref.pos[:, 0]).norm(dim=-1) > cfg.drift_m
-    turned = quat_angle(sim.rot[:, 0], ref.rot[:, 0]) > cfg.drift_rad
-    return strayed & old, turned & old
+    off_m, off_rad = root_offset(sim, ref)
+    return (off_m > cfg.drift_m) & old, (off_rad > cfg.drift_rad) & old
 
 
 def has_diverged(sim_pos: Tensor) -> Tensor:

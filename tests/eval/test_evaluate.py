@@ -73,7 +73,7 @@ def test_falls_say_where_in_the_clip_each_episode_ended(character: Character, re
     assert len(falls) == r["episodes"] == 4
     assert all(f["clip"] == "synthetic" and 0.0 <= f["t_s"] < 120 / 60 for f in falls)
     assert [f["t_s"] for f in falls] == sorted(f["t_s"] for f in falls)
-    assert all(set(f) == {"clip", "t_s", "why"} and f["why"] == "fell" for f in falls)
+    assert all(set(f) == {"clip", "t_s", "why", "off_m", "off_deg"} and f["why"] == "fell" for f in falls)
     assert r["ends"] == {"fell": 4, "strayed": 0, "turned": 0, "diverged": 0}
 
 
@@ -88,6 +88,8 @@ def test_an_episode_that_drifts_ends_as_strayed_or_turned(character: Character, 
         ended = evaluate(character, reference, zero_policy, cfg, run)
         assert ended["ends"] == {"fell": 0, "strayed": 0, "turned": 0, "diverged": 0} | {why: 4}
         assert [f["why"] for f in ended["falls"]] == [why] * 4
+        if why == "strayed":  # the root's offset as it ended: past the 1 mm it crossed
+            assert all(f["off_m"] >= 1e-3 for f in ended["falls"])
 
 
 def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(character: Character):
@@ -100,12 +102,13 @@ def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(char
 
     ref = build_reference([synthetic_clip(120), synthetic_clip(90, cyclic=True)], character)
     ref.names = ["once", "loop"]
+    off = [torch.tensor([[float("nan"), float("nan")], [0.3, math.pi / 4]]), torch.tensor([[1.234, math.pi / 2]])]
     got = where_fell(ref, [torch.tensor([1, 0]), torch.tensor([0])], [torch.tensor([200, 30]), torch.tensor([500])],
-                     [torch.tensor([4, 1]), torch.tensor([3])])
-    assert got == [{"clip": "once", "t_s": 0.5, "why": "fell"}, {"clip": "once", "t_s": round(119 / 60, 2),
-                                                                 "why": "turned"},
-                   {"clip": "loop", "t_s": round(22 / 60, 2), "why": "diverged"}]
-    assert where_fell(ref, [], [], []) == []
+                     [torch.tensor([4, 1]), torch.tensor([3])], off)
+    assert got == [{"clip": "once", "t_s": 0.5, "why": "fell", "off_m": 0.3, "off_deg": 45},
+                   {"clip": "once", "t_s": round(119 / 60, 2), "why": "turned", "off_m": 1.234, "off_deg": 90},
+                   {"clip": "loop", "t_s": round(22 / 60, 2), "why": "diverged", "off_m": None, "off_deg": None}]
+    assert where_fell(ref, [], [], [], []) == []
 
 
 def test_fall_moments_count_the_falls_in_stretches_of_each_clip_most_first():
