@@ -238,15 +238,6 @@ def _world_tag(gym_cfg) -> str:
     return tag + (f"_boxes{b.mass:g}kg" if b.mass > 0 else "")
 
 
-def _hold_drift(run) -> None:
-    """``--drift-hold``: the run's policy sees the drift held within the bounds its episodes ended at
-    (``gym.drift_m``, ``gym.drift_rad``); refused for a policy that sees no drift."""
-    if getattr(run.models.policy, "ground", None) is None:
-        raise SupertrackError(f"--drift-hold: {run.path}'s policy does not see the drift (it was trained on flat "
-                              "ground without gym.drift_on_flat)")
-    run.models.policy.drift_bound = (run.config.gym.drift_m, run.config.gym.drift_rad)
-
-
 # -- eval -----------------------------------------------------------------------------------
 def cmd_eval(args: argparse.Namespace) -> None:
     from supertrack.eval.evaluate import EvalConfig, evaluate, evaluate_per_clip, falls_line, per_clip_line
@@ -271,8 +262,6 @@ def cmd_eval(args: argparse.Namespace) -> None:
                        average=not args.raw_policy)
         char, ref, gym_cfg, note, tags = run.character, run.reference, run.config.gym, run.data_note, run.tags
         policy, name = (zero_policy, "zero") if args.policy == "zero" else (run.models.policy, "trained")
-        if args.drift_hold:
-            _hold_drift(run)
     if note:
         print(f"note: {note}", flush=True)
     if args.no_drift_end:
@@ -285,8 +274,6 @@ def cmd_eval(args: argparse.Namespace) -> None:
               f"{gym_cfg.terrain.wavelength:g} m, seed {gym_cfg.terrain.seed}", flush=True)
     if args.no_drift_end:
         head["drift_end"] = False
-    if args.drift_hold:
-        head["drift_hold"] = True
     if gym_cfg.boxes.mass > 0:
         b = gym_cfg.boxes
         head["boxes"] = dataclasses.asdict(b)
@@ -1058,10 +1045,6 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-drift-end", action="store_true",
                     help="on rough ground (or with gym.drift_on_flat), end episodes by falls only, not also when the "
                          "root has drifted 1 m or turned 90 degrees from the reference's (paper §4.2)")
-    ev.add_argument("--drift-hold", action="store_true",
-                    help="a policy that sees the drift (rough ground, gym.drift_on_flat) sees it held within the "
-                         "bounds its training episodes ended at (1 m, 90 degrees): for ground where the drift ends "
-                         "no episode (flat ground, --no-drift-end)")
     ev.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ev.set_defaults(fn=cmd_eval)
 

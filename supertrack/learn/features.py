@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
-from supertrack.math.quat import quat_conj, quat_mul, quat_rotate_inv, quat_to_rotvec, rotvec_to_quat, two_axis
+from supertrack.math.quat import quat_conj, quat_mul, quat_rotate_inv, two_axis
 from supertrack.sim.terrain import Ground
 from supertrack.state import BodyState
 
@@ -63,27 +63,16 @@ DRIFT_FEATURES = 9  # root_drift's width
 DRIFT_SCALE = 0.25  # m and two-axis units: the drift features' fixed normalisation (the data has none: K is K)
 
 
-def root_drift(sim: BodyState, kin: BodyState, bound: tuple[float, float] | None = None) -> Tensor:
+def root_drift(sim: BodyState, kin: BodyState) -> Tensor:
     """Where the reference's root is from the simulated one's, in the simulated root's frame (paper §4.2:
     the world-space root position and rotation difference): ``[..., 9]``, the position ``[3]`` and the
     two-axis rotation ``conj(s) (x) k`` less the identity's ``[6]``, each over :data:`DRIFT_SCALE`
-    (zero when the two roots coincide). With ``bound`` (metres, radians), the drift is held within it:
-    the offset shortened to ``bound[0]``, the rotation to ``bound[1]`` about its own axis (the drift a
-    policy trained with the drift ends saw: past them its episodes ended)."""
+    (zero when the two roots coincide)."""
     s_rot = sim.rot[..., 0, :]
     pos = quat_rotate_inv(s_rot, kin.pos[..., 0, :] - sim.pos[..., 0, :])
-    q = quat_mul(quat_conj(s_rot), kin.rot[..., 0, :])
-    if bound is not None:
-        pos = held_within(pos, bound[0])
-        q = rotvec_to_quat(held_within(quat_to_rotvec(q), bound[1]))
-    rot = two_axis(q)
+    rot = two_axis(quat_mul(quat_conj(s_rot), kin.rot[..., 0, :]))
     eye = two_axis(torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=rot.dtype, device=rot.device))
     return torch.cat((pos, rot - eye), dim=-1) / DRIFT_SCALE
-
-
-def held_within(v: Tensor, limit: float) -> Tensor:
-    """``v`` shortened to length ``limit`` where it is longer, as it is elsewhere. ``[..., D] -> [..., D]``."""
-    return v * (limit / v.norm(dim=-1, keepdim=True).clamp_min(limit))
 
 
 def target_features(target_rot: Tensor, target_vel: Tensor) -> Tensor:

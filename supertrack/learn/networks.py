@@ -119,8 +119,6 @@ class Policy(nn.Module):
         self.register_buffer("hinge_axes", hinge_axes.clone().float())
         self.register_buffer("hinge_mask", hinge_mask.clone())
         self.ground = ground
-        # (metres, radians): the drift input held within them (root_drift's bound; eval --drift-hold); None: as it is
-        self.drift_bound: tuple[float, float] | None = None
         self.net = mlp(2 * (16 * bodies + 3) + (DRIFT_FEATURES if ground is not None else 0), 3 * joints, cfg)
         if init_scale != 1.0:
             with torch.no_grad():
@@ -133,7 +131,7 @@ class Policy(nn.Module):
         g = self.ground
         parts = [self.state_norm(local(sim, g).flat()), self.state_norm(local(kin_next, g).flat())]
         if g is not None:
-            parts.append(root_drift(sim, kin_next, self.drift_bound))
+            parts.append(root_drift(sim, kin_next))
         return torch.cat(parts, dim=-1)
 
     def forward(self, sim: BodyState, kin_next: BodyState) -> Tensor:

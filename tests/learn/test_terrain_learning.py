@@ -17,7 +17,7 @@ from test_trainer import close, fill, make_trainer, tiny_config, train
 
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
-from supertrack.learn.features import DRIFT_SCALE, held_within, local, root_drift
+from supertrack.learn.features import DRIFT_SCALE, local, root_drift
 from supertrack.learn.losses import tracking_terms
 from supertrack.math.quat import quat_from_axis_angle
 from supertrack.sim.step import END_CAUSES, GymConfig, drift_hits, failure_cause, has_failed, policy_ground, with_world
@@ -65,22 +65,6 @@ def test_root_drift_of_a_worked_case():
                           atol=1e-6)
     assert torch.allclose(root_drift(sim.map(lambda t: t[None]), sim.map(lambda t: t[None])), torch.zeros(1, 9),
                           atol=1e-6)
-
-
-def test_the_drift_held_within_a_bound_is_shortened_past_it_and_kept_inside_it():
-    """held_within: (3, 4) held within 1 is (0.6, 0.8); (0.3, 0.4) and zero stay as they are. root_drift with the
-    bound (1 m, 90 degrees): the reference 3 m ahead along x and yawed 150 degrees is seen 1 m ahead, yawed 90; one
-    0.5 m ahead and yawed 45 degrees is seen as without the bound."""
-    assert torch.allclose(held_within(torch.tensor([[3.0, 4.0], [0.3, 0.4], [0.0, 0.0]]), 1.0),
-                          torch.tensor([[0.6, 0.8], [0.3, 0.4], [0.0, 0.0]]))
-    sim = _state([[0.0, 0.0, 0.9]]).map(lambda t: t[None])
-    bound = (1.0, math.pi / 2)
-    far = root_drift(sim, _state([[3.0, 0.0, 0.9]], yaw=math.radians(150)).map(lambda t: t[None]), bound)[0]
-    want = root_drift(sim, _state([[1.0, 0.0, 0.9]], yaw=math.pi / 2).map(lambda t: t[None]))[0]
-    assert torch.allclose(far, want, atol=1e-5)
-    assert torch.allclose(far[:3] * DRIFT_SCALE, torch.tensor([1.0, 0.0, 0.0]), atol=1e-6)
-    near = _state([[0.5, 0.0, 0.9]], yaw=math.radians(45)).map(lambda t: t[None])
-    assert torch.allclose(root_drift(sim, near, bound), root_drift(sim, near), atol=1e-6)
 
 
 def test_drift_terms_and_terminations_on_rough_ground_or_with_the_drift_on_flat_ground():

@@ -19,7 +19,7 @@ from supertrack.cli import main
 from supertrack.learn.config import load_yaml
 from supertrack.sim.shard import GymShard
 from supertrack.sim.step import GymConfig
-from supertrack.sim.terrain import Ground, TerrainConfig, height_at, make_heights
+from supertrack.sim.terrain import TerrainConfig, height_at, make_heights
 
 BUMPY = TerrainConfig(kind="rough", amplitude=0.12, wavelength=0.4, size=6.0, cell=0.05, seed=2, tiles=3)
 
@@ -78,7 +78,7 @@ def test_flat_ground_is_the_gym_as_before(character: Character, reference: Refer
 def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     """`train --terrain rough --terrain-amplitude 0.03` saves the terrain in config.yaml; `eval` on the run is on
     that ground and says so in its JSON (and its plot's name), `eval --terrain flat` is on flat ground, and a bad
-    amplitude is one clear error; `eval --drift-hold` says so in its JSON."""
+    amplitude is one clear error."""
     from supertrack.mocap.bvh import write_bvh
 
     take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
@@ -99,28 +99,6 @@ def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, c
     assert main(["eval", str(run), "--no-drift-end", "--episodes", "2", "--max-seconds", "1", "--json",
                  "--no-plots"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["drift_end"] is False
-    assert main(["eval", str(run), "--terrain", "flat", "--drift-hold", "--episodes", "2", "--max-seconds", "1",
-                 "--json", "--no-plots"]) == 0
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["drift_hold"] is True
     assert main(["eval", str(run), "--terrain-amplitude", "-1", "--episodes", "2"]) == 2
     assert "amplitude" in capsys.readouterr().err
     assert np.isfinite(res["normalized_episode_length"])
-
-
-def test_drift_hold_sets_the_runs_bounds_on_a_policy_that_sees_the_drift_and_refuses_one_that_does_not():
-    """`eval --drift-hold`: the policy's drift_bound becomes the run's (gym.drift_m, gym.drift_rad); a policy with
-    no ground (flat-trained, no drift input) is refused, naming the run."""
-    from types import SimpleNamespace
-
-    from supertrack.cli import _hold_drift
-    from supertrack.errors import SupertrackError
-
-    def fake_run(ground):
-        return SimpleNamespace(path="runs/x", models=SimpleNamespace(policy=SimpleNamespace(ground=ground)),
-                               config=SimpleNamespace(gym=GymConfig(drift_m=0.7, drift_rad=1.2)))
-
-    run = fake_run(Ground.level())
-    _hold_drift(run)
-    assert run.models.policy.drift_bound == (0.7, 1.2)
-    with pytest.raises(SupertrackError, match="runs/x.*does not see the drift"):
-        _hold_drift(fake_run(None))
