@@ -9,7 +9,7 @@ Per control step (METHOD.md §4):
    frame's record row (S_t, K_t, T_t);
 2. MuJoCo steps the physics (``substeps`` at 240 Hz);
 3. :meth:`StepMaths.advance`: the new state S_{t+1} from ``qpos``/``qvel``, the reference at
-   ``t + 1`` for the next step, and the episode ends (:func:`failure_cause`, the evaluation's rule:
+   ``t + 1`` for the next step, and the episode ends (:func:`end_hits`, the evaluation's rule:
    :func:`has_fallen`, on rough ground :func:`drift_hits`, :func:`has_diverged`; the clip's end, the
    length cap);
 4. :meth:`StepMaths.place`: for the characters that restart, a reference pose lifted clear of the
@@ -160,16 +160,21 @@ def has_diverged(sim_pos: Tensor) -> Tensor:
 
 
 END_CAUSES = ("fell", "strayed", "turned", "diverged")  # failure_cause's codes 1 to 4 (0: the episode goes on)
-DIVERGED = 1 + END_CAUSES.index("diverged")  # the one cause that is not the character's (a NaN, not a fall)
+
+
+def end_hits(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> tuple[Tensor, ...]:
+    """The evaluation's (and the gym's) rule for the end of an episode, one ``[N]`` mask per cause of
+    :data:`END_CAUSES`, in its order: fallen (against the reference it tracked, ``kin_next [N, B]``),
+    strayed off the reference's place and turned off its heading (:func:`drift_hits`: rough ground, or
+    ``drift_on_flat``), diverged."""
+    return (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg), *drift_hits(sim, kin_next, length, cfg),
+            has_diverged(sim.pos))
 
 
 def failure_cause(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
-    """Why each episode ends by the evaluation's rule (the gym's): 0 where it goes on, else 1 + the
-    index in :data:`END_CAUSES` of the first that holds: fallen (against the reference it tracked,
-    ``kin_next [N, B]``), strayed off the reference's place or turned off its heading (:func:`drift_hits`:
-    rough ground, or ``drift_on_flat``), or diverged. ``-> [N]`` long."""
-    hits = (has_fallen(sim.pos, kin_next.pos[:, head, 2], head, length, cfg), *drift_hits(sim, kin_next, length, cfg),
-            has_diverged(sim.pos))
+    """Why each episode ends: 0 where it goes on, else 1 + the index in :data:`END_CAUSES` of the first
+    of :func:`end_hits` that holds. ``-> [N]`` long."""
+    hits = end_hits(sim, kin_next, head, length, cfg)
     cause = torch.zeros(length.shape, dtype=torch.long, device=length.device)
     for code in range(len(hits), 0, -1):  # the last first, so that the first that holds is written last
         cause = torch.where(hits[code - 1], code, cause)
@@ -177,8 +182,8 @@ def failure_cause(sim: BodyState, kin_next: BodyState, head: int, length: Tensor
 
 
 def has_failed(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
-    """The evaluation's end of an episode, as the gym's (:func:`failure_cause`, any cause). ``-> [N]``."""
-    return failure_cause(sim, kin_next, head, length, cfg) > 0
+    """The evaluation's end of an episode, as the gym's (:func:`end_hits`, any cause). ``-> [N]``."""
+    return torch.stack(end_hits(sim, kin_next, head, length, cfg)).any(dim=0)
 
 
 def start_end(clip_len: Tensor, cyclic: Tensor) -> Tensor:
@@ -302,9 +307,9 @@ class StepMaths:
         cfg, ref = self.cfg, self.ref
         sim = self._read(qpos, qvel)
         head = self.kin.character.head
-        cause = failure_cause(sim, tracked, head, length, cfg)  # the evaluation's rule
-        failed = cause > 0
-        fallen = failed & (cause != DIVERGED)  # fell, strayed or turned: the character's own end
+        fell, strayed, turned, diverged = end_hits(sim, tracked, head, length, cfg)  # the evaluation's rule
+        fallen = fell | strayed | turned  # the character's own end (a divergence is the simulation's)
+        failed = fallen | diverged
         clip_end = ~ref.cyclic[clip] & (t >= ref.clip_len[clip] - 1)
         capped = (length >= cfg.max_frames) if cfg.max_frames else torch.zeros_like(fallen)
         timed_out = (clip_end | capped) & ~failed
