@@ -71,8 +71,8 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     age = torch.zeros(n, dtype=torch.long)  # frames survived
     err_w, err_l, err_r, err_frames = (torch.zeros(n, dtype=torch.float64) for _ in range(4))
     curve = []
-    # where each episode that ended was in its clip, why, and how far its root was off the reference's
-    fell_clip, fell_t, fell_why, fell_off = [], [], [], []
+    # (clip, frame, cause, root offset) chunks of the episodes that ended: where in its clip, why, how far off
+    end_chunks = []
     head = character.head
     with torch.no_grad():
         for f in range(frames):
@@ -83,16 +83,14 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
             sim = shard.advance()
             age += alive.long()
             cause = failure_cause(sim, kin_next, head, age, gym_cfg)
-            fallen = cause > 0
-            ok = alive & ~fallen
-            down = alive & fallen
+            ended = cause > 0  # by any of END_CAUSES
+            ok = alive & ~ended
+            down = alive & ended
             if down.any():
-                fell_clip.append(shard.clip[down].clone())
-                fell_t.append(shard.t[down].clone())
-                fell_why.append(cause[down].clone())
-                fell_off.append(torch.stack(root_offset(sim, kin_next), dim=-1)[down])
+                end_chunks.append((shard.clip[down].clone(), shard.t[down].clone(), cause[down].clone(),
+                                   torch.stack(root_offset(sim, kin_next), dim=-1)[down]))
             _accumulate(character, sim, kin_next, ok, err_w, err_l, err_r, err_frames)
-            alive &= ~fallen
+            alive &= ~ended
             curve.append(float(alive.float().mean()))
             _restart_finished_clips(shard, reference)
             if progress is not None and (f + 1) % int(10 * fps) == 0:
@@ -107,7 +105,7 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     per_r = err_r[has] / err_frames[has]
     total = err_frames.sum().clamp_min(1)
     survival = {f"{t}s": curve[int(t * fps) - 1] for t in SURVIVAL_TIMES_S if int(t * fps) <= len(curve)}
-    falls = where_fell(reference, fell_clip, fell_t, fell_why, fell_off)
+    falls = where_fell(reference, *(torch.cat(c) for c in zip(*end_chunks, strict=True))) if end_chunks else []
     return {
         "episodes": n,
         "seed": cfg.seed,
@@ -129,18 +127,14 @@ def evaluate(character: Character, reference: Reference, policy: Policy, gym_cfg
     }
 
 
-def where_fell(reference: Reference, clips: list[torch.Tensor], frames: list[torch.Tensor],
-               causes: list[torch.Tensor], offsets: list[torch.Tensor]) -> list[dict]:
-    """``{"clip": name, "t_s": second of the clip, "why": cause, "off_m", "off_deg"}`` for each
-    ``(clip, frame, cause, offset)`` of the ended episodes (``clips``, ``frames``, ``causes``: chunks of
-    ``[k]`` each; a cause is :func:`~supertrack.sim.step.failure_cause`'s code; an offset ``[k, 2]`` is
-    :func:`~supertrack.sim.step.root_offset`'s metres and radians as the episode ended), a cyclic clip's
-    frame taken within its loop (``Reference.clip_frame``); sorted by clip order, then time."""
-    if not clips:
-        return []
-    clip = torch.cat(clips)
-    off = torch.cat(offsets)
-    rows = sorted(zip(clip.tolist(), reference.clip_frame(clip, torch.cat(frames)).tolist(), torch.cat(causes).tolist(),
+def where_fell(reference: Reference, clip: torch.Tensor, frame: torch.Tensor, cause: torch.Tensor,
+               off: torch.Tensor) -> list[dict]:
+    """``{"clip": name, "t_s": second of the clip, "why": cause, "off_m", "off_deg"}`` for each ended
+    episode: ``clip``, ``frame``, ``cause [k]`` (a cause is :func:`~supertrack.sim.step.failure_cause`'s
+    code) and ``off [k, 2]`` (:func:`~supertrack.sim.step.root_offset`'s metres and radians as the episode
+    ended), a cyclic clip's frame taken within its loop (``Reference.clip_frame``); sorted by clip order,
+    then time."""
+    rows = sorted(zip(clip.tolist(), reference.clip_frame(clip, frame).tolist(), cause.tolist(),
                       off[:, 0].tolist(), torch.rad2deg(off[:, 1]).tolist(), strict=True))
     return [{"clip": reference.names[c], "t_s": round(f / reference.fps, 2), "why": END_CAUSES[w - 1],
              "off_m": _finite(m, 3), "off_deg": _finite(d, 0)} for c, f, w, m, d in rows]

@@ -102,13 +102,13 @@ def test_where_fell_names_the_clip_and_second_a_cyclic_clip_within_its_loop(char
 
     ref = build_reference([synthetic_clip(120), synthetic_clip(90, cyclic=True)], character)
     ref.names = ["once", "loop"]
-    off = [torch.tensor([[float("nan"), float("nan")], [0.3, math.pi / 4]]), torch.tensor([[1.234, math.pi / 2]])]
-    got = where_fell(ref, [torch.tensor([1, 0]), torch.tensor([0])], [torch.tensor([200, 30]), torch.tensor([500])],
-                     [torch.tensor([4, 1]), torch.tensor([3])], off)
+    off = torch.tensor([[float("nan"), float("nan")], [0.3, math.pi / 4], [1.234, math.pi / 2]])
+    got = where_fell(ref, torch.tensor([1, 0, 0]), torch.tensor([200, 30, 500]), torch.tensor([4, 1, 3]), off)
     assert got == [{"clip": "once", "t_s": 0.5, "why": "fell", "off_m": 0.3, "off_deg": 45},
                    {"clip": "once", "t_s": round(119 / 60, 2), "why": "turned", "off_m": 1.234, "off_deg": 90},
                    {"clip": "loop", "t_s": round(22 / 60, 2), "why": "diverged", "off_m": None, "off_deg": None}]
-    assert where_fell(ref, [], [], [], []) == []
+    none = torch.zeros(0, dtype=torch.long)
+    assert where_fell(ref, none, none, none, torch.zeros(0, 2)) == []
 
 
 def test_fall_moments_count_the_falls_in_stretches_of_each_clip_most_first():
