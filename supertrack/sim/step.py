@@ -60,8 +60,8 @@ class GymConfig:
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
     drift_m: float = 1.0  # where the drift counts (sees_drift), the root this far from the reference's (m) is a fall
     drift_rad: float = math.pi / 2  # too (§4.2), or turned this far from it
-    # (inf for both: no drift end. Trained so on rough walk, 2 seeds against 2, interleaved: survival at 60 s on
-    # flat ground 0.00-0.03 against 0.41, and worse tracking (docs/results.md), so the paper's bounds stay.)
+    # Both inf: no drift end. Rough-trained so on walk, 2 seeds against 2, interleaved: survival at 60 s on flat
+    # ground 0.00-0.03 against 0.41, and worse tracking (docs/results.md), so the paper's bounds stay.
     # The roots' drift of §4.2 on flat ground too: the policy sees the simulated root's world offset and turn
     # from the reference's, learns the rpos/rrot losses, and episodes end beyond drift_m or drift_rad. Without
     # it, flat ground's policy tracks the pose in its own frame and wanders off the mocap's path (viz/ghost.py).
