@@ -58,8 +58,8 @@ class GymConfig:
     max_frames: int = 512  # an episode ends at this length (0: no cap, as in evaluation)
     min_frames: int = 48  # falls are not checked before this many frames
     fall_height: float = 0.25  # m: head height off the reference by more than this is a fall
-    drift_m: float = 1.0  # where the drift counts (sees_drift), the root this far from the reference's (m) is a fall
-    drift_rad: float = math.pi / 2  # too (§4.2), or turned this far from it
+    drift_m: float = 1.0  # where the drift counts (sees_drift), the root this far (m) from the reference's ends it:
+    drift_rad: float = math.pi / 2  # strayed (§4.2); or turned this far from it (rad): turned
     # Both inf: no drift end. Rough-trained so on walk, 2 seeds against 2, interleaved: survival at 60 s on flat
     # ground 0.00-0.03 against 0.41, and worse tracking (docs/results.md), so the paper's bounds stay.
     # The roots' drift of §4.2 on flat ground too: the policy sees the simulated root's world offset and turn
@@ -176,11 +176,8 @@ def end_hits(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg
 def failure_cause(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
     """Why each episode ends: 0 where it goes on, else 1 + the index in :data:`END_CAUSES` of the first
     of :func:`end_hits` that holds. ``-> [N]`` long."""
-    hits = end_hits(sim, kin_next, head, length, cfg)
-    cause = torch.zeros(length.shape, dtype=torch.long, device=length.device)
-    for code in range(len(hits), 0, -1):  # the last first, so that the first that holds is written last
-        cause = torch.where(hits[code - 1], code, cause)
-    return cause
+    hits = torch.stack(end_hits(sim, kin_next, head, length, cfg))  # [causes, N]
+    return torch.where(hits.any(dim=0), hits.long().argmax(dim=0) + 1, 0)  # argmax: the first that holds
 
 
 def has_failed(sim: BodyState, kin_next: BodyState, head: int, length: Tensor, cfg: GymConfig) -> Tensor:
