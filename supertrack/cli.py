@@ -382,8 +382,9 @@ def _add_ghost_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ghost", choices=GHOST_PLACES, default=None,
                    help="where the mocap ghost is drawn: on the character (moved on the ground onto the simulated "
                         "root and heading: the pose the policy tracks) or in the world, where the mocap is (on flat "
-                        "ground the character drifts away from it); default: on the character on flat ground, in "
-                        "the world on rough ground or for a run with gym.drift_on_flat")
+                        "ground the character drifts away from it); default: in the world for a run that sees the "
+                        "drift (rough ground, unless gym.drift_on_rough=false; flat with gym.drift_on_flat), else on "
+                        "the character")
 
 
 def cmd_view(args: argparse.Namespace) -> None:

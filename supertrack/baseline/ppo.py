@@ -37,18 +37,18 @@ from supertrack.learn.features import Normalizer, fit_stats
 from supertrack.learn.networks import Policy
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
-from supertrack.sim.step import policy_ground
+from supertrack.sim.step import policy_ground, sees_drift
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
 
 
 def build_policy(cfg: PPOConfig, character: Character, state_norm: Normalizer) -> Policy:
-    """The deterministic policy (the actor's mean) in SuperTrack's form: where the gym ends episodes on
-    the roots' drift (rough ground, or ``gym.drift_on_flat``), it sees the drift and the heights above
-    the ground as SuperTrack's does (:func:`~supertrack.sim.step.policy_ground`)."""
+    """The deterministic policy (the actor's mean) in SuperTrack's form: it sees the heights above the
+    ground and, where the gym ends episodes on the roots' drift (:func:`~supertrack.sim.step.sees_drift`),
+    the drift, as SuperTrack's does (:func:`~supertrack.sim.step.policy_ground`)."""
     return Policy(character.num_bodies, character.num_joints, cfg.policy.net, state_norm,
                   character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha, absolute=cfg.gym.targets == "absolute",
-                  ground=policy_ground(cfg.gym))
+                  ground=policy_ground(cfg.gym), drift=sees_drift(cfg.gym))
 
 
 class KeptStorage(RolloutStorage):

@@ -29,7 +29,7 @@ from supertrack.export.graph import OPSET, ExportedPolicy, example_inputs, refer
 from supertrack.export.runtime import INPUTS, OUTPUTS
 from supertrack.export.sidecar import reference_arrays, sidecar
 from supertrack.learn.networks import Policy
-from supertrack.sim.step import sees_drift
+from supertrack.sim.step import policy_ground, sees_drift
 from supertrack.state import BodyState
 
 PRECISIONS = ("fp32", "int8")
@@ -177,8 +177,9 @@ def export_run(run, out: str | Path, precision: str = "fp32", check_frames: int 
     if gym.targets != "offset":
         raise SupertrackError(f"{run.path}: export takes policies of offset targets; this run's are "
                               f"gym.targets={gym.targets} (the paper's comparison setting, §6)")
-    if sees_drift(gym):  # rough ground, or gym.drift_on_flat
-        seen = (f"the heights of {gym.terrain.kind} ground and the roots' drift (§4.2)" if gym.terrain.kind != "flat"
+    if policy_ground(gym) is not None:  # rough ground, or gym.drift_on_flat
+        drift = " and the roots' drift (§4.2)" if sees_drift(gym) else ""
+        seen = (f"the heights of {gym.terrain.kind} ground{drift}" if gym.terrain.kind != "flat"
                 else "the roots' drift on flat ground (§4.2, gym.drift_on_flat)")
         raise SupertrackError(f"{run.path}: this run's policy sees {seen}, which the ONNX graph has no inputs for yet")
     out.parent.mkdir(parents=True, exist_ok=True)

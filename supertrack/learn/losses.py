@@ -25,7 +25,7 @@ from supertrack.state import BodyState
 
 WORLD_TERMS = ("pos", "vel", "rot", "ang")
 POLICY_TERMS = ("lpos", "lvel", "lrot", "lang", "hei", "up")
-DRIFT_TERMS = ("rpos", "rrot")  # on rough ground only (paper §4.2)
+DRIFT_TERMS = ("rpos", "rrot")  # where the drift is seen only (paper §4.2; sim.step.sees_drift)
 REG_TERMS = ("lreg", "sreg")
 
 
@@ -67,7 +67,8 @@ def regulariser_reference(sigma: float) -> dict[str, Tensor]:
     return {"lreg": torch.tensor(3 * sigma**2), "sreg": torch.tensor(3 * sigma * math.sqrt(2 / math.pi))}
 
 
-def policy_reference_terms(win: Window, dt: float, sigma: float, ground: Ground | None = None) -> dict[str, Tensor]:
+def policy_reference_terms(win: Window, dt: float, sigma: float, ground: Ground | None = None,
+                           drift: bool = False) -> dict[str, Tensor]:
     """The policy's terms for constant-velocity extrapolation of each window's first simulated state
     against the reference, and the regularisers at offsets of the noise's size.
 
@@ -77,13 +78,15 @@ def policy_reference_terms(win: Window, dt: float, sigma: float, ground: Ground 
     """
     with torch.no_grad():
         _, pred = world_model_loss(None, win, dt, constant_velocity_frame)
-        return {**tracking_terms(pred, win.kin[:, 1:], ground), **regulariser_reference(sigma)}
+        return {**tracking_terms(pred, win.kin[:, 1:], ground, drift), **regulariser_reference(sigma)}
 
 
-def tracking_terms(pred: BodyState, kin: BodyState, ground: Ground | None = None) -> dict[str, Tensor]:
+def tracking_terms(pred: BodyState, kin: BodyState, ground: Ground | None = None,
+                   drift: bool = False) -> dict[str, Tensor]:
     """The six local terms of Algorithm 2: ``Local(P)`` against ``Local(K)``, ``[N, W, B]`` each. On rough
-    ``ground`` the heights are above it, and the two drift terms of §4.2 join them: ``rpos``, the world
-    distance (L1) between the roots, and ``rrot``, the rotation between them (a rotation vector's L1)."""
+    ``ground`` the heights are above it. With ``drift`` (:func:`~supertrack.sim.step.sees_drift`), the two
+    drift terms of §4.2 join them: ``rpos``, the world distance (L1) between the roots, and ``rrot``, the
+    rotation between them (a rotation vector's L1)."""
     p, k = local(pred, ground), local(kin, ground)
     terms = {
         "lpos": (p.pos_l - k.pos_l).abs().mean(),
@@ -93,7 +96,7 @@ def tracking_terms(pred: BodyState, kin: BodyState, ground: Ground | None = None
         "hei": (p.height - k.height).abs().mean(),
         "up": (p.up_l - k.up_l).abs().mean(),
     }
-    if ground is not None:
+    if drift:
         terms["rpos"] = (pred.pos[..., 0, :] - kin.pos[..., 0, :]).abs().mean()
         terms["rrot"] = quat_diff_rotvec(pred.rot[..., 0, :], kin.rot[..., 0, :]).abs().mean()
     return terms
@@ -160,7 +163,7 @@ def policy_rollout(policy: Policy, model: WorldModel, win: Window, k_rot: Tensor
     window's kinematic joint rotations and velocities (``k_rot [N, W, J, 4]``, ``k_vel [N, W, J, 3]``,
     :func:`~supertrack.character.reference.joint_targets`) and, optionally, its noise (``[W - 1, N, J,
     3]``, :func:`policy_noise`; None: ``sigma`` x a fresh draw each frame). Returns the tracking terms
-    (the six local ones, and the two drift terms on rough ground), the two offset regularisers, and
+    (the six local ones, and the two drift terms with the policy's ``drift``), the two offset regularisers, and
     ``dead`` with ``survival``. ``frame`` and ``track`` may be compiled versions of
     :func:`policy_frame` and :func:`tracking_terms`; with the noise given it is one pure function of its
     tensors, which ``torch.compile`` can take whole (``compile_scope=window``).
@@ -187,7 +190,7 @@ def policy_rollout(policy: Policy, model: WorldModel, win: Window, k_rot: Tensor
     pred = BodyState.stack(preds, dim=1)
     o = torch.stack(offsets, dim=1)
     terms = {
-        **track(pred, kin[:, 1:], policy.ground),
+        **track(pred, kin[:, 1:], policy.ground, policy.drift),
         "lreg": (o * o).sum(-1).mean(),
         "sreg": o.abs().sum(-1).mean(),
     }

@@ -99,18 +99,18 @@ class WorldModel(nn.Module):
 
 
 class Policy(nn.Module):
-    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]`` (with a ground, rough or flat with
-    ``gym.drift_on_flat``, also the roots' drift, :func:`~supertrack.learn.features.root_drift`); hinge
-    offsets on their axis."""
+    """PD offsets ``o [..., J, 3]`` from ``[Local(S), Local(K_next)]`` (with ``drift``, also the roots' drift,
+    :func:`~supertrack.learn.features.root_drift`); hinge offsets on their axis."""
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
                  hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0,
-                 absolute: bool = False, ground: Ground | None = None):
+                 absolute: bool = False, ground: Ground | None = None, drift: bool | None = None):
         """``init_scale`` multiplies the last layer's initial weights (and, unless it is 1, zeroes its bias),
         so that a small value starts the policy near plain PD (zero offsets). ``absolute``: the outputs
         are the targets themselves, not offsets from the mocap (``gym.targets=absolute``). ``ground``:
-        (§4.2, :func:`~supertrack.sim.step.policy_ground`) heights above it, and the drift of the simulated
-        root from the reference's."""
+        (§4.2, :func:`~supertrack.sim.step.policy_ground`) heights above it. ``drift``
+        (:func:`~supertrack.sim.step.sees_drift`; None: with a ground): the drift of the simulated root from
+        the reference's too."""
         super().__init__()
         self.joints = joints
         self.alpha = alpha
@@ -119,18 +119,19 @@ class Policy(nn.Module):
         self.register_buffer("hinge_axes", hinge_axes.clone().float())
         self.register_buffer("hinge_mask", hinge_mask.clone())
         self.ground = ground
-        self.net = mlp(2 * (16 * bodies + 3) + (DRIFT_FEATURES if ground is not None else 0), 3 * joints, cfg)
+        self.drift = ground is not None if drift is None else drift
+        self.net = mlp(2 * (16 * bodies + 3) + (DRIFT_FEATURES if self.drift else 0), 3 * joints, cfg)
         if init_scale != 1.0:
             with torch.no_grad():
                 self.net[-1].weight.mul_(init_scale)
                 self.net[-1].bias.zero_()
 
     def features(self, sim: BodyState, kin_next: BodyState) -> Tensor:
-        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)`` (with a
-        ground, then ``root_drift(S, K_next)`` ``[..., 9]``)."""
+        """The network input ``[..., 2 (16 B + 3)]``: normalised ``Local(S)`` and ``Local(K_next)`` (with
+        ``drift``, then ``root_drift(S, K_next)`` ``[..., 9]``)."""
         g = self.ground
         parts = [self.state_norm(local(sim, g).flat()), self.state_norm(local(kin_next, g).flat())]
-        if g is not None:
+        if self.drift:
             parts.append(root_drift(sim, kin_next))
         return torch.cat(parts, dim=-1)
 

@@ -45,7 +45,7 @@ from supertrack.learn.networks import PREDICTS, Policy, WorldModel
 from supertrack.learn.optim import OPTIMIZERS, make_optimizer, step_factor
 from supertrack.learn.runlog import Budget, RunLog, drive
 from supertrack.sim.gym import Gym
-from supertrack.sim.step import policy_ground
+from supertrack.sim.step import policy_ground, sees_drift
 from supertrack.sim.terrain import Ground
 
 LOSS_WEIGHTS = ("reference", "first_batch")
@@ -76,12 +76,12 @@ class Models:
 
 def build_models(cfg: TrainConfig, character: Character, stats: FeatureStats) -> Models:
     b, j = character.num_bodies, character.num_joints
-    # rough ground: both networks see heights above it (§4.2); the policy, also the roots' drift (gym.drift_on_flat:
-    # on flat ground too)
+    # rough ground: both networks see heights above it (§4.2); the policy, also the roots' drift (sees_drift: on
+    # rough ground unless gym.drift_on_rough is off, on flat ground with gym.drift_on_flat)
     wm = WorldModel(b, j, cfg.world_model.net, stats, cfg.world_model.predicts, Ground.of(cfg.gym.terrain))
     pol = Policy(b, j, cfg.policy.net, stats.state, character.hinge_axes[1:], character.hinge_mask, cfg.gym.alpha,
                  init_scale=cfg.policy.init_scale, absolute=cfg.gym.targets == "absolute",
-                 ground=policy_ground(cfg.gym))
+                 ground=policy_ground(cfg.gym), drift=sees_drift(cfg.gym))
     return Models(wm, pol)
 
 
@@ -385,7 +385,8 @@ class Trainer:
         win = self.buffer.sample(c.batch, c.window).to(self.device)
         calibrating = not self.pol_weights.calibrated  # the references are computed once, not every step
         if calibrating and self.cfg.loss_weights == "reference":
-            self._calibrate(self.pol_weights, policy_reference_terms(win, self.dt, c.sigma, self.models.policy.ground),
+            pol = self.models.policy
+            self._calibrate(self.pol_weights, policy_reference_terms(win, self.dt, c.sigma, pol.ground, pol.drift),
                             {"dead": c.survival_weight})
         factor = self.policy_lr_factor()
         self.pol_opt.set_lr(c.lr * factor)

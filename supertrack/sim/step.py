@@ -66,6 +66,9 @@ class GymConfig:
     # from the reference's, learns the rpos/rrot losses, and episodes end beyond drift_m or drift_rad. Without
     # it, flat ground's policy tracks the pose in its own frame and wanders off the mocap's path (viz/ghost.py).
     drift_on_flat: bool = False
+    # And on rough ground (the paper's, on by default); off, the policy there sees the heights above the ground
+    # but not the drift, learns no rpos/rrot, and episodes end by falls only, as on flat ground.
+    drift_on_rough: bool = True
     alpha: float = ALPHA  # rad, offset scale
     targets: str = "offset"  # the policy's output: "offset" from the mocap's rotation, or "absolute" (§6)
     target_velocity: bool = True  # feed the reference joint velocities as PD target velocities
@@ -127,14 +130,15 @@ def has_fallen(sim_pos: Tensor, ref_head_z: Tensor, head: int, length: Tensor, c
 
 def sees_drift(cfg: GymConfig) -> bool:
     """Whether the roots' drift (paper §4.2) is seen by the policy, learnt and ends episodes: on rough
-    ground always, on flat ground with ``cfg.drift_on_flat``."""
-    return cfg.terrain.kind != "flat" or cfg.drift_on_flat
+    ground with ``cfg.drift_on_rough`` (the default), on flat ground with ``cfg.drift_on_flat``."""
+    return cfg.drift_on_rough if cfg.terrain.kind != "flat" else cfg.drift_on_flat
 
 
 def policy_ground(cfg: GymConfig) -> Ground | None:
     """The ground the policy is built with: the terrain's on rough ground, flat ground's (height 0
-    everywhere) with ``drift_on_flat``, none otherwise (heights are world z, no drift inputs)."""
-    return Ground.seen(cfg.terrain) if sees_drift(cfg) else None
+    everywhere) with ``drift_on_flat``, none otherwise (heights are world z, no drift inputs). Whether it
+    also sees the drift is :func:`sees_drift`'s."""
+    return Ground.of(cfg.terrain) or (Ground.level() if cfg.drift_on_flat else None)
 
 
 def root_offset(sim: BodyState, ref: BodyState) -> tuple[Tensor, Tensor]:

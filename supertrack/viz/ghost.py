@@ -9,7 +9,8 @@ two roots and shifted so that its root is above the simulated one, its heights k
 the policy tracks. On rough ground the reference stands on the ground under the mocap's root, and a
 policy trained there tracks the mocap's place (it is told the world difference, and episodes end
 beyond 1 m or 90 degrees, paper §4.2): there the ghost is drawn where the mocap is. So it is for a
-policy trained on flat ground with the drift too (``gym.drift_on_flat``).
+policy trained on flat ground with the drift too (``gym.drift_on_flat``); one trained on rough ground
+without it (``gym.drift_on_rough`` off) tracks the pose alone, and gets the ghost on the character.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ GHOST_PLACES = ("character", "world")
 
 
 def default_place(gym: GymConfig) -> str:
-    """``world`` where the policy tracks the mocap's place (rough ground, or ``gym.drift_on_flat``),
+    """``world`` where the policy tracks the mocap's place (:func:`~supertrack.sim.step.sees_drift`),
     ``character`` otherwise (see the module docstring)."""
     return "world" if sees_drift(gym) else "character"
 

@@ -17,10 +17,20 @@ from test_trainer import close, fill, make_trainer, tiny_config, train
 
 from supertrack.character.character import Character
 from supertrack.character.reference import Reference
-from supertrack.learn.features import DRIFT_SCALE, local, root_drift
+from supertrack.learn.features import DRIFT_FEATURES, DRIFT_SCALE, Normalizer, local, root_drift
 from supertrack.learn.losses import tracking_terms
+from supertrack.learn.networks import NetConfig, Policy
 from supertrack.math.quat import quat_from_axis_angle
-from supertrack.sim.step import END_CAUSES, GymConfig, drift_hits, failure_cause, has_failed, policy_ground, with_world
+from supertrack.sim.step import (
+    END_CAUSES,
+    GymConfig,
+    drift_hits,
+    failure_cause,
+    has_failed,
+    policy_ground,
+    sees_drift,
+    with_world,
+)
 from supertrack.sim.terrain import Ground, TerrainConfig, make_heights, with_terrain
 from supertrack.state import BodyState
 
@@ -73,9 +83,9 @@ def test_drift_terms_and_terminations_on_rough_ground_or_with_the_drift_on_flat_
     not, and so on flat ground with gym.drift_on_flat; on flat ground without it none does."""
     kin = _state([[0.0, 0.0, 0.9], [0.0, 0.0, 1.6]])
     sim = _state([[0.3, 0.0, 0.9], [0.3, 0.0, 1.6]])
-    terms = tracking_terms(sim.map(lambda t: t[None]), kin.map(lambda t: t[None]), Ground.level())
+    terms = tracking_terms(sim.map(lambda t: t[None]), kin.map(lambda t: t[None]), Ground.level(), drift=True)
     assert float(terms["rpos"]) == pytest.approx(0.1) and float(terms["rrot"]) == pytest.approx(0.0, abs=1e-6)
-    assert "rpos" not in tracking_terms(sim, kin)
+    assert "rpos" not in tracking_terms(sim, kin) and "rpos" not in tracking_terms(sim, kin, Ground.of(ROUGH))
     rough, flat = GymConfig(terrain=ROUGH), GymConfig()
     k = BodyState.stack([kin] * 4, dim=0)
     s = BodyState.stack([_state([[1.2, 0, 0.9], [1.2, 0, 1.6]]), _state([[0.8, 0, 0.9], [0.8, 0, 1.6]]),
@@ -110,6 +120,31 @@ def test_the_policys_ground_is_the_terrains_flat_grounds_with_the_drift_or_none(
     assert level is not None and float(level(torch.tensor([[3.0, -7.0], [0.1, 0.2]])).abs().max()) == 0.0
     rough = policy_ground(GymConfig(terrain=ROUGH, drift_on_flat=True))
     assert torch.equal(rough.heights, torch.tensor(make_heights(ROUGH)).float())
+
+
+def test_without_the_drift_on_rough_ground_the_policy_sees_the_heights_alone_and_only_falls_end(character: Character):
+    """gym.drift_on_rough=false: the policy keeps rough ground's heights but takes no drift inputs (its first layer
+    is 9 narrower than with them, and moving the reference's root by one period of the terrain, 4 m, and turning it
+    100 degrees changes nothing it sees), and a root 1.2 m off or turned 100 degrees ends no episode."""
+    cfg = GymConfig(terrain=ROUGH, drift_on_rough=False)
+    ground = policy_ground(cfg)
+    assert not sees_drift(cfg) and sees_drift(GymConfig(terrain=ROUGH)) and ground is not None
+    assert torch.equal(ground.heights, torch.tensor(make_heights(ROUGH)).float())
+    b, j = character.num_bodies, character.num_joints
+    nets = {drift: Policy(b, j, NetConfig(1, 8), Normalizer.empty(16 * b + 3), character.hinge_axes[1:],
+                          character.hinge_mask, ground=ground, drift=drift) for drift in (False, True)}
+    assert nets[True].net[0].in_features - nets[False].net[0].in_features == DRIFT_FEATURES
+    sim = _state([[0.0, 0.0, 0.9]] * b)
+    kin, moved = _state([[0.0, 0.0, 0.9]] * b), _state([[ROUGH.size, 0.0, 0.9]] * b, yaw=math.radians(100))
+    def one(x: BodyState) -> BodyState:
+        return x.map(lambda t: t[None])
+
+    assert torch.equal(nets[False].features(one(sim), one(kin)), nets[False].features(one(sim), one(moved)))
+    assert not torch.equal(nets[True].features(one(sim), one(kin)), nets[True].features(one(sim), one(moved)))
+    s, k = BodyState.stack([_state([[1.2, 0, 0.9], [1.2, 0, 1.6]])], dim=0), BodyState.stack(
+        [_state([[0, 0, 0.9], [0, 0, 1.6]], yaw=math.radians(100))], dim=0)
+    old = torch.full((1,), 48)
+    assert not torch.cat(drift_hits(s, k, old, cfg)).any() and has_failed(s, k, 1, old, GymConfig(terrain=ROUGH))
 
 
 def _train_with_drift_terms(tr, iterations: int) -> list[dict[str, float]]:
