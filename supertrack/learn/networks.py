@@ -104,13 +104,12 @@ class Policy(nn.Module):
 
     def __init__(self, bodies: int, joints: int, cfg: NetConfig, state_norm: Normalizer,
                  hinge_axes: Tensor, hinge_mask: Tensor, alpha: float = ALPHA, init_scale: float = 1.0,
-                 absolute: bool = False, ground: Ground | None = None, drift: bool | None = None):
+                 absolute: bool = False, ground: Ground | None = None, drift: bool = False):
         """``init_scale`` multiplies the last layer's initial weights (and, unless it is 1, zeroes its bias),
         so that a small value starts the policy near plain PD (zero offsets). ``absolute``: the outputs
         are the targets themselves, not offsets from the mocap (``gym.targets=absolute``). ``ground``:
         (§4.2, :func:`~supertrack.sim.step.policy_ground`) heights above it. ``drift``
-        (:func:`~supertrack.sim.step.sees_drift`; None: with a ground): the drift of the simulated root from
-        the reference's too."""
+        (:func:`~supertrack.sim.step.sees_drift`): the drift of the simulated root from the reference's too."""
         super().__init__()
         self.joints = joints
         self.alpha = alpha
@@ -119,7 +118,7 @@ class Policy(nn.Module):
         self.register_buffer("hinge_axes", hinge_axes.clone().float())
         self.register_buffer("hinge_mask", hinge_mask.clone())
         self.ground = ground
-        self.drift = ground is not None if drift is None else drift
+        self.drift = drift
         self.net = mlp(2 * (16 * bodies + 3) + (DRIFT_FEATURES if self.drift else 0), 3 * joints, cfg)
         if init_scale != 1.0:
             with torch.no_grad():
