@@ -78,8 +78,8 @@ def _character_pixels(png: bytes) -> np.ndarray:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install chromium)")
 def test_the_page_draws_the_character_and_it_moves(run: Run):
-    """`view`'s page in headless Chromium: screenshots a second apart show the character (pixels of its colour),
-    and they differ where it is (it moves: the policy is stepped live). The synthetic walk repeats every second,
+    """`view`'s page in headless Chromium: screenshots show the character (pixels of its colour), and they differ
+    where it is (it moves: the policy is stepped live). The synthetic walk repeats every second,
     and a pose a whole cycle on can look the same, so screenshots every 0.3 s over 1.8 s are compared, each pair."""
     from supertrack.viz.view import Viewer
 
