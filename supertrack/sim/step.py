@@ -67,7 +67,10 @@ class GymConfig:
     # it, flat ground's policy tracks the pose in its own frame and wanders off the mocap's path (viz/ghost.py).
     drift_on_flat: bool = False
     # And on rough ground (the paper's, on by default); off, the policy there sees the heights above the ground
-    # but not the drift, learns no rpos/rrot, and episodes end by falls only, as on flat ground.
+    # but not the drift, learns no rpos/rrot, and episodes end by falls only, as on flat ground. Off, LaFAN1 walk4's
+    # rough-trained policies stayed up on flat ground (0.94-0.97 at 60 s against 0.03-0.09) and fell less on 5 cm,
+    # but wandered off the mocap's place (docs/results.md, 2 seeds against 2). Folders saved before this setting
+    # have no key for it and load with the default, so flipping it needs them read as on first.
     drift_on_rough: bool = True
     alpha: float = ALPHA  # rad, offset scale
     targets: str = "offset"  # the policy's output: "offset" from the mocap's rotation, or "absolute" (§6)
