@@ -134,17 +134,19 @@ def test_without_the_drift_on_rough_ground_the_policy_sees_the_heights_alone_and
     nets = {drift: Policy(b, j, NetConfig(1, 8), Normalizer.empty(16 * b + 3), character.hinge_axes[1:],
                           character.hinge_mask, ground=ground, drift=drift) for drift in (False, True)}
     assert nets[True].net[0].in_features - nets[False].net[0].in_features == DRIFT_FEATURES
-    sim = _state([[0.0, 0.0, 0.9]] * b)
-    kin, moved = _state([[0.0, 0.0, 0.9]] * b), _state([[ROUGH.size, 0.0, 0.9]] * b, yaw=math.radians(100))
+
     def one(x: BodyState) -> BodyState:
         return x.map(lambda t: t[None])
 
+    sim = _state([[0.0, 0.0, 0.9]] * b)
+    kin, moved = _state([[0.0, 0.0, 0.9]] * b), _state([[ROUGH.size, 0.0, 0.9]] * b, yaw=math.radians(100))
     assert torch.equal(nets[False].features(one(sim), one(kin)), nets[False].features(one(sim), one(moved)))
     assert not torch.equal(nets[True].features(one(sim), one(kin)), nets[True].features(one(sim), one(moved)))
     s, k = BodyState.stack([_state([[1.2, 0, 0.9], [1.2, 0, 1.6]])], dim=0), BodyState.stack(
         [_state([[0, 0, 0.9], [0, 0, 1.6]], yaw=math.radians(100))], dim=0)
     old = torch.full((1,), 48)
-    assert not torch.cat(drift_hits(s, k, old, cfg)).any() and has_failed(s, k, 1, old, GymConfig(terrain=ROUGH))
+    assert not torch.cat(drift_hits(s, k, old, cfg)).any() and not has_failed(s, k, 1, old, cfg)
+    assert has_failed(s, k, 1, old, GymConfig(terrain=ROUGH))  # the same roots end the paper's episodes
 
 
 def _train_with_drift_terms(tr, iterations: int) -> list[dict[str, float]]:
