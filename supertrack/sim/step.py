@@ -141,7 +141,7 @@ def policy_ground(cfg: GymConfig) -> Ground | None:
     """The ground the policy is built with: the terrain's on rough ground, flat ground's (height 0
     everywhere) with ``drift_on_flat``, none otherwise (heights are world z, no drift inputs). Whether it
     also sees the drift is :func:`sees_drift`'s."""
-    return Ground.of(cfg.terrain) or (Ground.level() if cfg.drift_on_flat else None)
+    return Ground.seen(cfg.terrain) if cfg.terrain.kind != "flat" or cfg.drift_on_flat else None
 
 
 def root_offset(sim: BodyState, ref: BodyState) -> tuple[Tensor, Tensor]:
