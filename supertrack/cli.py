@@ -208,6 +208,9 @@ def _add_world_args(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--terrain-amplitude", type=float, default=None, metavar="M",
                    help="rough ground's highest bump and deepest dip, m (default 0.05)")
     p.add_argument("--terrain-seed", type=int, default=None, help="rough ground's seed (default 0)")
+    p.add_argument("--terrain-flat-share", type=float, default=None, metavar="SHARE",
+                   help="the share of rough ground left level, in patches about 3 m wide among the bumps "
+                        "(default 0, or a run's own)")
     p.add_argument("--boxes", type=float, default=None, metavar="KG",
                    help="throw a box of this mass at each character every --box-every seconds (paper §5.1.7; "
                         "0: none) (default: none, or a run's own)")
@@ -218,7 +221,8 @@ def _add_world_args(p: argparse.ArgumentParser, default: str) -> None:
 
 def _world_changes(args: argparse.Namespace) -> dict[str, dict]:
     """The ``gym.terrain`` and ``gym.boxes`` settings that the terrain and box flags give."""
-    given = {"terrain": {"kind": args.terrain, "amplitude": args.terrain_amplitude, "seed": args.terrain_seed},
+    given = {"terrain": {"kind": args.terrain, "amplitude": args.terrain_amplitude, "seed": args.terrain_seed,
+                         "flat_share": args.terrain_flat_share},
              "boxes": {"mass": args.boxes, "speed": args.box_speed, "every_s": args.box_every,
                        "size": args.box_size}}
     return {part: {key: value for key, value in keys.items() if value is not None} for part, keys in given.items()}
@@ -234,7 +238,8 @@ def _with_world(gym_cfg, args: argparse.Namespace):
 def _world_tag(gym_cfg) -> str:
     """``""`` on flat ground with no boxes, else e.g. ``"_rough5cm"``, ``"_boxes5kg"`` (for file names)."""
     t, b = gym_cfg.terrain, gym_cfg.boxes
-    tag = "" if t.kind == "flat" else f"_{t.kind}{100 * t.amplitude:g}cm" + (f"s{t.seed}" if t.seed else "")
+    tag = "" if t.kind == "flat" else (f"_{t.kind}{100 * t.amplitude:g}cm" + (f"s{t.seed}" if t.seed else "")
+                                       + (f"_level{100 * t.flat_share:g}pc" if t.flat_share else ""))
     return tag + (f"_boxes{b.mass:g}kg" if b.mass > 0 else "")
 
 
@@ -271,7 +276,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
     if gym_cfg.terrain.kind != "flat":
         head["terrain"] = dataclasses.asdict(gym_cfg.terrain)
         print(f"eval: on {gym_cfg.terrain.kind} ground, amplitude {gym_cfg.terrain.amplitude:g} m, wavelength "
-              f"{gym_cfg.terrain.wavelength:g} m, seed {gym_cfg.terrain.seed}", flush=True)
+              f"{gym_cfg.terrain.wavelength:g} m, seed {gym_cfg.terrain.seed}"
+              + (f", {gym_cfg.terrain.flat_share:g} of it level" if gym_cfg.terrain.flat_share else ""), flush=True)
     if args.no_drift_end:
         head["drift_end"] = False
     if gym_cfg.boxes.mass > 0:

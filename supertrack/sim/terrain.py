@@ -5,11 +5,13 @@ The heights are white noise smoothed to a chosen ``wavelength`` (a Gaussian filt
 frequency domain, so the bumps are about that wide), shifted to mean zero and scaled so that the
 highest bump or deepest dip is ``amplitude``. They sample a square of side ``size`` centred on the
 origin every ``cell`` metres; ``heights[r, c]`` lies at ``x = -size/2 + c * cell``,
-``y = -size/2 + r * cell``. The field is periodic (the filter works on the torus; the last row and
-column repeat the first), so copies of it side by side join without a seam: the ground is
-``tiles x tiles`` copies of the square (one heightfield asset, a geom per copy), the centre one at
-the origin, enough for a minute-long episode that starts near the origin. Past the last copy
-there is no ground.
+``y = -size/2 + r * cell``. With ``flat_share`` above 0, that share of the ground is left level
+(height 0): a second smoothed noise, about ``patch`` metres wide, picks the level patches, and the
+bumps fade in over the next tenth of the area around them, so that one run trains on both. The
+field is periodic (the filter works on the torus; the last row and column repeat the first), so
+copies of it side by side join without a seam: the ground is ``tiles x tiles`` copies of the square
+(one heightfield asset, a geom per copy), the centre one at the origin, enough for a minute-long
+episode that starts near the origin. Past the last copy there is no ground.
 
 MuJoCo draws and collides a heightfield as two triangles a cell, split along the diagonal from
 sample ``(r, c)`` to ``(r + 1, c + 1)``; :func:`height_at` interpolates on those same triangles,
@@ -39,6 +41,8 @@ class TerrainConfig:
     cell: float = 0.1  # m between height samples
     seed: int = 0
     tiles: int = 9  # copies of the square along each side (odd: one is centred on the origin)
+    flat_share: float = 0.0  # the share of the ground left level (height 0), in patches among the bumps
+    patch: float = 3.0  # m: about how wide a level or a rough patch is (with flat_share above 0)
 
     def validate(self) -> None:
         if self.kind not in KINDS:
@@ -52,6 +56,11 @@ class TerrainConfig:
         if self.tiles < 1 or self.tiles % 2 == 0:
             raise ValueError(f"terrain.tiles ({self.tiles}) must be odd and at least 1: one copy is centred on the "
                              "origin")
+        if not 0.0 <= self.flat_share < 1.0:
+            raise ValueError(f"terrain.flat_share ({self.flat_share}) must be at least 0 and below 1: the share "
+                             "of the ground left level")
+        if self.flat_share > 0 and self.patch < 2 * self.cell:
+            raise ValueError(f"terrain.patch ({self.patch} m) must be at least 2 cells ({2 * self.cell} m)")
         if self.wavelength < 2 * self.cell:
             raise ValueError(f"terrain.wavelength ({self.wavelength} m) must be at least 2 cells "
                              f"({2 * self.cell} m): shorter bumps fall between the samples")
@@ -62,6 +71,19 @@ class TerrainConfig:
         return int(round(self.size / self.cell)) + 1
 
 
+FLAT_BLEND = 0.1  # the share of the ground over which the bumps fade in around a level patch
+
+
+def _smoothed(rng: np.random.Generator, period: int, cell: float, wavelength: float) -> np.ndarray:
+    """``[period, period]`` white noise smoothed to about ``wavelength`` metres (periodic: the filter works on
+    the torus)."""
+    noise = rng.standard_normal((period, period))
+    k = 2 * np.pi * np.fft.fftfreq(period, d=cell)  # rad / m along each axis
+    k2 = k[:, None] ** 2 + k[None, :] ** 2
+    sigma = wavelength / (2 * np.pi)  # a Gaussian bump of this standard deviation is ~wavelength wide
+    return np.fft.ifft2(np.fft.fft2(noise) * np.exp(-0.5 * k2 * sigma**2)).real
+
+
 def make_heights(cfg: TerrainConfig) -> np.ndarray:
     """``[S, S]`` heights in metres (``S = cfg.samples``), seeded; zeros for flat ground."""
     cfg.validate()
@@ -69,12 +91,13 @@ def make_heights(cfg: TerrainConfig) -> np.ndarray:
     if cfg.kind == "flat":
         return np.zeros((n, n))
     period = n - 1  # samples in one period: the last row and column repeat the first
-    noise = np.random.default_rng(cfg.seed).standard_normal((period, period))
-    k = 2 * np.pi * np.fft.fftfreq(period, d=cfg.cell)  # rad / m along each axis
-    k2 = k[:, None] ** 2 + k[None, :] ** 2
-    sigma = cfg.wavelength / (2 * np.pi)  # a Gaussian bump of this standard deviation is ~wavelength wide
-    smooth = np.fft.ifft2(np.fft.fft2(noise) * np.exp(-0.5 * k2 * sigma**2)).real
+    smooth = _smoothed(np.random.default_rng(cfg.seed), period, cfg.cell, cfg.wavelength)
     smooth -= smooth.mean()
+    if cfg.flat_share > 0:
+        patches = _smoothed(np.random.default_rng([cfg.seed, 1]), period, cfg.cell, cfg.patch)
+        lo, hi = np.quantile(patches, [cfg.flat_share, min(1.0, cfg.flat_share + FLAT_BLEND)])
+        fade = np.clip((patches - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+        smooth *= fade * fade * (3 - 2 * fade)  # 0 on the level patches, 1 on the rough, smooth between
     smooth *= cfg.amplitude / np.abs(smooth).max()
     return np.pad(smooth, ((0, 1), (0, 1)), mode="wrap")
 

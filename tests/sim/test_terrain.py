@@ -29,19 +29,21 @@ def ray_height(m: mujoco.MjModel, d: mujoco.MjData, x: float, y: float) -> float
     return top - dist
 
 
-def test_heights_match_mujocos_ray_cast_everywhere():
+@pytest.mark.parametrize("flat_share", [0.0, 0.5])
+def test_heights_match_mujocos_ray_cast_everywhere(flat_share: float):
     """At 300 random points (and at every sample), height_at is the height at which mj_ray meets the field:
-    the same triangles, not a bilinear blend of the four samples around a point."""
-    heights = make_heights(SMALL)
-    m, d = model_of(heights, SMALL)
+    the same triangles, not a bilinear blend of the four samples around a point; with level patches too."""
+    cfg = TerrainConfig(**{**SMALL.__dict__, "flat_share": flat_share, "patch": 1.0})
+    heights = make_heights(cfg)
+    m, d = model_of(heights, cfg)
     rng = np.random.default_rng(0)
     xy = rng.uniform(-1.99, 1.99, size=(300, 2))
-    ours = height_at(torch.tensor(heights), SMALL.cell, torch.tensor(xy)).numpy()
+    ours = height_at(torch.tensor(heights), cfg.cell, torch.tensor(xy)).numpy()
     theirs = np.array([ray_height(m, d, x, y) for x, y in xy])
     assert np.abs(ours - theirs).max() < 1e-5
     grid = torch.stack(torch.meshgrid(torch.linspace(-2, 2, 41, dtype=torch.float64),
                                       torch.linspace(-2, 2, 41, dtype=torch.float64), indexing="xy"), dim=-1)
-    assert torch.allclose(height_at(torch.tensor(heights), SMALL.cell, grid), torch.tensor(heights), atol=1e-12)
+    assert torch.allclose(height_at(torch.tensor(heights), cfg.cell, grid), torch.tensor(heights), atol=1e-12)
 
 
 def test_the_field_repeats_and_its_copies_join_without_a_seam():
@@ -85,12 +87,34 @@ def test_heights_are_seeded_of_the_amplitude_and_smoothness_asked():
     assert not make_heights(TerrainConfig(size=4.0)).any()
 
 
+def test_a_share_of_the_ground_is_left_level_and_the_rest_keeps_its_bumps():
+    """With flat_share 0.4 that share of one period is exactly 0; where the patches are rough (beyond the fade,
+    a tenth of the area) the heights are the field without level patches times one factor; the largest
+    |height| is still the amplitude; the field still repeats; the bumps fade in without a step; the same
+    seed gives the same patches."""
+    base = TerrainConfig(kind="rough", amplitude=0.05, wavelength=0.5, size=20.0, cell=0.1, seed=2)
+    cfg = TerrainConfig(**{**base.__dict__, "flat_share": 0.4, "patch": 2.0})
+    bumps, h = make_heights(base), make_heights(cfg)
+    period = h[:-1, :-1]
+    assert (period == 0).mean() == pytest.approx(0.4, abs=1e-3)
+    ratio = period / np.where(period == 0, 1.0, bumps[:-1, :-1])
+    assert (np.abs(ratio - ratio.max()) < 1e-9).mean() > 0.45  # the rough half, less the fade
+    assert np.abs(h).max() == pytest.approx(0.05)
+    assert np.array_equal(h[0], h[-1]) and np.array_equal(h[:, 0], h[:, -1])
+    step = lambda f: np.abs(np.diff(f, axis=0)).max()  # noqa: E731 - the largest rise between two samples
+    assert step(h) < 1.5 * ratio.max() * step(bumps)
+    assert np.array_equal(h, make_heights(cfg))
+
+
 @pytest.mark.parametrize(("change", "message"), [
     ({"kind": "hills"}, "is not one of"),
     ({"amplitude": 0.0}, "must be above 0"),
     ({"wavelength": 0.1}, "at least 2 cells"),
     ({"size": 0.2}, "at least 4 cells"),
     ({"tiles": 2}, "must be odd"),
+    ({"flat_share": 1.0}, "below 1"),
+    ({"flat_share": -0.1}, "at least 0"),
+    ({"flat_share": 0.5, "patch": 0.1}, "patch"),
 ])
 def test_bad_settings_name_what_is_wrong(change: dict, message: str):
     with pytest.raises(ValueError, match=message):

@@ -77,8 +77,8 @@ def test_flat_ground_is_the_gym_as_before(character: Character, reference: Refer
 
 def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     """`train --terrain rough --terrain-amplitude 0.03` saves the terrain in config.yaml; `eval` on the run is on
-    that ground and says so in its JSON (and its plot's name), `eval --terrain flat` is on flat ground, and a bad
-    amplitude is one clear error."""
+    that ground and says so in its JSON (and its plot's name), `eval --terrain flat` is on flat ground,
+    `--terrain-flat-share` leaves a share of it level, and a bad amplitude or share is one clear error."""
     from supertrack.mocap.bvh import write_bvh
 
     take = write_bvh(synthetic_clip(240), tmp_path / "walk.bvh")
@@ -99,6 +99,13 @@ def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, c
     assert main(["eval", str(run), "--no-drift-end", "--episodes", "2", "--max-seconds", "1", "--json",
                  "--no-plots"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["drift_end"] is False
+    assert main(["eval", str(run), "--terrain-flat-share", "0.5", "--episodes", "2", "--max-seconds", "1", "--json",
+                 "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert "0.5 of it level" in out and json.loads(out.strip().splitlines()[-1])["terrain"]["flat_share"] == 0.5
+    assert terrain.flat_share == 0.0  # the run's own: none level unless asked
     assert main(["eval", str(run), "--terrain-amplitude", "-1", "--episodes", "2"]) == 2
     assert "amplitude" in capsys.readouterr().err
+    assert main(["eval", str(run), "--terrain-flat-share", "1", "--episodes", "2"]) == 2
+    assert "flat_share" in capsys.readouterr().err
     assert np.isfinite(res["normalized_episode_length"])
