@@ -41,7 +41,9 @@ class TerrainConfig:
     cell: float = 0.1  # m between height samples
     seed: int = 0
     tiles: int = 9  # copies of the square along each side (odd: one is centred on the origin)
-    flat_share: float = 0.0  # the share of the ground left level (height 0), in patches among the bumps
+    # The share of the ground left level (height 0), in patches among the bumps. 0.5 on LaFAN1 walk4 (2 seeds
+    # against 2, docs/results.md) lifted survival at 60 s on flat ground and kept the drift's place; 0 for now.
+    flat_share: float = 0.0
     patch: float = 3.0  # m: about how wide a level or a rough patch is (with flat_share above 0)
 
     def validate(self) -> None:
