@@ -209,8 +209,8 @@ def _add_world_args(p: argparse.ArgumentParser, default: str) -> None:
                    help="rough ground's highest bump and deepest dip, m (default 0.05)")
     p.add_argument("--terrain-seed", type=int, default=None, help="rough ground's seed (default 0)")
     p.add_argument("--terrain-flat-share", type=float, default=None, metavar="SHARE",
-                   help="the share of rough ground left level, in patches about 3 m wide among the bumps "
-                        "(default 0, or a run's own)")
+                   help="the share of rough ground left level, in patches about gym.terrain.patch (3 m) wide "
+                        "among the bumps (default 0, or a run's own)")
     p.add_argument("--boxes", type=float, default=None, metavar="KG",
                    help="throw a box of this mass at each character every --box-every seconds (paper §5.1.7; "
                         "0: none) (default: none, or a run's own)")
