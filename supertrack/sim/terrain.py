@@ -7,7 +7,8 @@ highest bump or deepest dip is ``amplitude``. They sample a square of side ``siz
 origin every ``cell`` metres; ``heights[r, c]`` lies at ``x = -size/2 + c * cell``,
 ``y = -size/2 + r * cell``. With ``flat_share`` above 0, that share of the ground is left level
 (height 0): a second smoothed noise, about ``patch`` metres wide, picks the level patches, and the
-bumps fade in over the next tenth of the area around them, so that one run trains on both. The
+bumps fade in over the next tenth of the area around them (a narrow band: a patch's edge can rise
+more steeply than the bumps do), so that one run trains on both. The
 field is periodic (the filter works on the torus; the last row and column repeat the first), so
 copies of it side by side join without a seam: the ground is ``tiles x tiles`` copies of the square
 (one heightfield asset, a geom per copy), the centre one at the origin, enough for a minute-long

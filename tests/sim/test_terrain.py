@@ -89,9 +89,9 @@ def test_heights_are_seeded_of_the_amplitude_and_smoothness_asked():
 
 def test_a_share_of_the_ground_is_left_level_and_the_rest_keeps_its_bumps():
     """With flat_share 0.4 that share of one period is exactly 0; where the patches are rough (beyond the fade,
-    a tenth of the area) the heights are the field without level patches times one factor; the largest
-    |height| is still the amplitude; the field still repeats; the bumps fade in without a step; the same
-    seed gives the same patches."""
+    a tenth of the area) the heights are the field without level patches times one factor; in that tenth they
+    lie strictly between (a hard edge has no such band); the largest |height| is still the amplitude; the
+    field still repeats; the same seed gives the same patches."""
     base = TerrainConfig(kind="rough", amplitude=0.05, wavelength=0.5, size=20.0, cell=0.1, seed=2)
     cfg = TerrainConfig(**{**base.__dict__, "flat_share": 0.4, "patch": 2.0})
     bumps, h = make_heights(base), make_heights(cfg)
@@ -101,8 +101,8 @@ def test_a_share_of_the_ground_is_left_level_and_the_rest_keeps_its_bumps():
     assert (np.abs(ratio - ratio.max()) < 1e-9).mean() > 0.45  # the rough half, less the fade
     assert np.abs(h).max() == pytest.approx(0.05)
     assert np.array_equal(h[0], h[-1]) and np.array_equal(h[:, 0], h[:, -1])
-    step = lambda f: np.abs(np.diff(f, axis=0)).max()  # noqa: E731 - the largest rise between two samples
-    assert step(h) < 1.5 * ratio.max() * step(bumps)
+    fading = (ratio > 1e-9) & (ratio < ratio.max() - 1e-9)
+    assert fading.mean() == pytest.approx(0.1, abs=0.01)
     assert np.array_equal(h, make_heights(cfg))
 
 

@@ -88,6 +88,7 @@ def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, c
                  "--terrain-amplitude", "0.03", *[a for s in tiny for a in ("--set", s)]]) == 0
     terrain = load_yaml(run / "config.yaml").gym.terrain
     assert (terrain.kind, terrain.amplitude, terrain.size, terrain.tiles) == ("rough", 0.03, 8.0, 3)
+    assert terrain.flat_share == 0.0  # none of it level unless asked
     capsys.readouterr()
     assert main(["eval", str(run), "--episodes", "2", "--max-seconds", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -103,7 +104,6 @@ def test_train_and_eval_take_the_terrain_from_the_command_line(tmp_path: Path, c
                  "--no-plots"]) == 0
     out = capsys.readouterr().out
     assert "0.5 of it level" in out and json.loads(out.strip().splitlines()[-1])["terrain"]["flat_share"] == 0.5
-    assert terrain.flat_share == 0.0  # the run's own: none level unless asked
     assert main(["eval", str(run), "--terrain-amplitude", "-1", "--episodes", "2"]) == 2
     assert "amplitude" in capsys.readouterr().err
     assert main(["eval", str(run), "--terrain-flat-share", "1", "--episodes", "2"]) == 2
